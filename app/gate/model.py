@@ -1,0 +1,90 @@
+"""Frozen values the gate works on.
+
+A `JobSet` holds the request's jobs as exact Decimals and, for computation, as integers scaled by one
+common power of ten (`scale`), so every sum and comparison in the gate is exact integer arithmetic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from decimal import Decimal
+from typing import Iterable, Sequence
+
+from app.numbers import decimals_of, from_scaled, to_scaled
+
+
+@dataclass(frozen=True, slots=True)
+class Job:
+    id: str
+    release: Decimal
+    wcet: Decimal
+    deadline: Decimal
+
+
+@dataclass(frozen=True)
+class JobSet:
+    """Jobs in request order plus their scaled-integer form.
+
+    `r[i]`, `c[i]`, `d[i]` are release, WCET and deadline of job i times `scale = 10**places`, with
+    `places` the most decimal places any value of the set has, so all three are exact integers.
+    """
+
+    jobs: tuple[Job, ...]
+    places: int
+    r: tuple[int, ...] = field(repr=False)
+    c: tuple[int, ...] = field(repr=False)
+    d: tuple[int, ...] = field(repr=False)
+
+    @classmethod
+    def of(cls, jobs: Iterable[Job]) -> "JobSet":
+        jobs = tuple(jobs)
+        places = 0
+        for j in jobs:
+            places = max(places, decimals_of(j.release), decimals_of(j.wcet), decimals_of(j.deadline))
+        return cls(
+            jobs=jobs,
+            places=places,
+            r=tuple(to_scaled(j.release, places) for j in jobs),
+            c=tuple(to_scaled(j.wcet, places) for j in jobs),
+            d=tuple(to_scaled(j.deadline, places) for j in jobs),
+        )
+
+    @classmethod
+    def from_tuples(cls, rows: Sequence[tuple[str, object, object, object]]) -> "JobSet":
+        """Convenience for tests: (id, release, wcet, deadline) with numbers as str/int/Decimal."""
+        return cls.of(Job(i, Decimal(str(r)), Decimal(str(c)), Decimal(str(d))) for i, r, c, d in rows)
+
+    def __len__(self) -> int:
+        return len(self.jobs)
+
+    @property
+    def scale(self) -> int:
+        return 10**self.places
+
+    def to_int(self, d: Decimal) -> int:
+        """A Decimal with at most `places` decimals in this set's scaled-integer units."""
+        return to_scaled(d, self.places)
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(j.id for j in self.jobs)
+
+    def dec(self, v: int) -> Decimal:
+        """A scaled integer back as an exact Decimal (scale is a power of ten, so this is exact)."""
+        return from_scaled(v, self.places)
+
+    def replace_job(self, index: int, *, release: Decimal | None = None, wcet: Decimal | None = None,
+                    deadline: Decimal | None = None) -> "JobSet":
+        j = self.jobs[index]
+        new = Job(j.id,
+                  j.release if release is None else release,
+                  j.wcet if wcet is None else wcet,
+                  j.deadline if deadline is None else deadline)
+        return JobSet.of(self.jobs[:index] + (new,) + self.jobs[index + 1:])
+
+    def subset(self, indices: Iterable[int]) -> "JobSet":
+        """The jobs at `indices`, in request order (scale kept, so values stay comparable)."""
+        idx = sorted(set(indices))
+        return JobSet(jobs=tuple(self.jobs[i] for i in idx), places=self.places,
+                      r=tuple(self.r[i] for i in idx), c=tuple(self.c[i] for i in idx),
+                      d=tuple(self.d[i] for i in idx))

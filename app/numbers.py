@@ -1,0 +1,115 @@
+"""Exact decimals at the boundary (SPEC §1): parse, validate, render, and scale to integers.
+
+JSON numbers are parsed as `Decimal` (never binary floats). The gate computes on integers after
+scaling every value of a job set by one power of ten, so all its arithmetic is exact.
+"""
+
+from __future__ import annotations
+
+from decimal import Decimal, InvalidOperation
+from typing import Any
+
+MAX_SIGNIFICANT_DIGITS = 18
+MAX_MAGNITUDE = Decimal(10) ** 12
+
+
+class NumberError(ValueError):
+    """A value is not a finite decimal within SPEC §1's limits."""
+
+
+def to_decimal(value: Any) -> Decimal:
+    """Convert a JSON-parsed number (Decimal, int, or str from a decimal parser) to a checked Decimal.
+
+    Floats are accepted only through their shortest repr (they should not reach here when the body is
+    parsed with `parse_float=Decimal`). Booleans are refused.
+    """
+    if isinstance(value, bool):
+        raise NumberError("must be a number, not a boolean")
+    if isinstance(value, Decimal):
+        d = value
+    elif isinstance(value, int):
+        d = Decimal(value)
+    elif isinstance(value, float):
+        d = Decimal(repr(value))
+    elif isinstance(value, str):
+        try:
+            d = Decimal(value)
+        except InvalidOperation as exc:
+            raise NumberError("must be a decimal number") from exc
+    else:
+        raise NumberError("must be a number")
+    if not d.is_finite():
+        raise NumberError("must be finite")
+    if abs(d) >= MAX_MAGNITUDE:
+        raise NumberError("must be below 10^12 in magnitude")
+    digits = d.normalize().as_tuple().digits if d != 0 else (0,)
+    if len(digits) > MAX_SIGNIFICANT_DIGITS:
+        raise NumberError(f"has more than {MAX_SIGNIFICANT_DIGITS} significant digits")
+    return d
+
+
+def canonical_text(d: Decimal) -> str:
+    """Plain notation, no exponent, no trailing zeros or point, -0 as 0 (SPEC §1): `2.4`, `3`, `0.0000001`."""
+    if d == 0:
+        return "0"
+    n = d.normalize()
+    sign, digits, exp = n.as_tuple()
+    assert isinstance(exp, int)
+    s = "".join(map(str, digits))
+    if exp >= 0:
+        body = s + "0" * exp
+    else:
+        k = -exp
+        if len(s) > k:
+            body = s[:-k] + "." + s[-k:]
+        else:
+            body = "0." + "0" * (k - len(s)) + s
+    return ("-" if sign else "") + body
+
+
+def decimals_of(d: Decimal) -> int:
+    """Number of digits after the point in the shortest exact form (0 for integers)."""
+    if d == 0:
+        return 0
+    exp = d.normalize().as_tuple().exponent
+    assert isinstance(exp, int)
+    return max(0, -exp)
+
+
+class JsonDecimal(Decimal):
+    """Marker subclass: a Decimal that the JSON encoder writes as a bare JSON number."""
+
+
+def json_number(d: Decimal | int) -> JsonDecimal:
+    """Wrap a value so responses write it as a JSON number in canonical decimal text."""
+    return JsonDecimal(canonical_text(Decimal(d)))
+
+
+def to_scaled(d: Decimal, places: int) -> int:
+    """`d * 10**places` as an exact int (no Decimal context rounding); `places >= decimals_of(d)`."""
+    sign, digits, exp = d.as_tuple()
+    assert isinstance(exp, int)
+    mant = int("".join(map(str, digits))) if digits else 0
+    shift = exp + places
+    if shift >= 0:
+        v = mant * 10**shift
+    else:
+        q, rem = divmod(mant, 10**-shift)
+        if rem:
+            raise ValueError(f"{d} needs more than {places} decimal places")
+        v = q
+    return -v if sign else v
+
+
+def from_scaled(v: int, places: int) -> Decimal:
+    """`v / 10**places` as an exact, normalized Decimal."""
+    if v == 0:
+        return Decimal(0)
+    sign = 1 if v < 0 else 0
+    return Decimal((sign, tuple(int(ch) for ch in str(abs(v))), -places)).normalize(_EXACT)
+
+
+# normalize() under the default context rounds to 28 digits; use a context wide enough for any scaled value.
+from decimal import Context as _Context  # noqa: E402
+
+_EXACT = _Context(prec=100000)
