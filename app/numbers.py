@@ -77,7 +77,12 @@ def decimals_of(d: Decimal) -> int:
 
 
 class JsonDecimal(Decimal):
-    """Marker subclass: a Decimal that the JSON encoder writes as a bare JSON number."""
+    """A Decimal whose text is canonical (SPEC §1), so the JSON encoder writes `2.4`, never `2.40` or `1E-7`."""
+
+    def __str__(self) -> str:
+        return canonical_text(self)
+
+    __repr__ = __str__
 
 
 def json_number(d: Decimal | int) -> JsonDecimal:

@@ -1,0 +1,365 @@
+"""Admissions: validate a request, run the gate, and issue a signed certificate or a rejection (SPEC §3-§5, §8).
+
+Everything here is independent of FastAPI. `admit` is what `POST /v1/admissions` calls.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+from decimal import Decimal
+from typing import Any, Sequence
+
+from sqlalchemy.exc import IntegrityError
+from sqlmodel import Session, select
+
+import app as app_pkg
+from app import jsonio
+from app.api.schemas import AdmissionRequest, JobIn, PolicyIn, PropertiesIn
+from app.certs import canonical, jws
+from app.certs.keys import KeyStore
+from app.errors import InvalidInput, NotFound
+from app.gate import pdc
+from app.gate.model import Job, JobSet
+from app.gate.repair import Hint, RepairResult
+from app.gate.service import Admitted, GateOptions, Rejected, decide
+from app.models import Certificate, IdempotencyRecord
+
+CERT_FORMAT = "veriros.admission-certificate/v1"
+CERT_TYP = "veriros-cert+jwt"
+DEFAULT_POLICY: dict[str, Any] = {"alpha": Decimal("0.5"), "k": 3, "delta_rev_s": Decimal("5.0"),
+                                  "gamma": Decimal("0.05"), "prob_test": "significant", "min_trials": None,
+                                  "stale_after_s": None}
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+# ---------------------------------------------------------------- validation
+
+def _job_field(i: int, job: JobIn, name: str) -> str:
+    return f"jobs[{i}].{name}"
+
+
+def validate_jobs(jobs: Sequence[JobIn], max_jobs: int) -> JobSet:
+    """SPEC §1's input rules beyond the schema; the message names the job and the field."""
+    if len(jobs) > max_jobs:
+        raise InvalidInput(f"a mission has at most {max_jobs} jobs (got {len(jobs)})", field="jobs")
+    for i, j in enumerate(jobs):
+        if j.release < 0:
+            raise InvalidInput(f"job {j.id!r}: release must be >= 0 (got {j.release})",
+                               field=_job_field(i, j, "release"))
+        if j.wcet < 0:
+            raise InvalidInput(f"job {j.id!r}: wcet must be >= 0 (got {j.wcet})", field=_job_field(i, j, "wcet"))
+        if j.deadline < j.release:
+            raise InvalidInput(f"job {j.id!r}: deadline must be >= release ({j.deadline} < {j.release})",
+                               field=_job_field(i, j, "deadline"))
+    return JobSet.of(Job(j.id, j.release, j.wcet, j.deadline) for j in jobs)
+
+
+def _fraction_field(value: Decimal | None, field: str, *, low_open: bool = True, high: Decimal = Decimal(1),
+                    high_open: bool = True) -> None:
+    if value is None:
+        return
+    if (value <= 0 if low_open else value < 0) or (value >= high if high_open else value > high):
+        lo = "(0" if low_open else "[0"
+        hi = f"{high})" if high_open else f"{high}]"
+        raise InvalidInput(f"{field} must be in {lo}, {hi} (got {value})", field=field)
+
+
+def resolve_policy(p: PolicyIn) -> dict[str, Any]:
+    """Merge the request's policy field by field over the defaults (SPEC §8)."""
+    merged = dict(DEFAULT_POLICY)
+    for k, v in p.model_dump(exclude_none=True).items():
+        merged[k] = v
+    _fraction_field(merged["alpha"], "policy.alpha", high_open=False)
+    _fraction_field(merged["gamma"], "policy.gamma")
+    if merged["delta_rev_s"] <= 0:
+        raise InvalidInput("policy.delta_rev_s must be > 0", field="policy.delta_rev_s")
+    if merged["stale_after_s"] is not None and merged["stale_after_s"] <= 0:
+        raise InvalidInput("policy.stale_after_s must be > 0", field="policy.stale_after_s")
+    return merged
+
+
+def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Analysis | None,
+                       policy: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """The certificate's timing and probabilistic properties with their resolved min_slack (SPEC §5)."""
+    if props is None:
+        props = PropertiesIn.model_validate({"timing": [{"id": "leg_deadlines"}]})
+    index = {job.id: i for i, job in enumerate(js.jobs)}
+    seen: set[str] = set()
+    timing: list[dict[str, Any]] = []
+    for n, t in enumerate(props.timing):
+        where = f"properties.timing[{n}]"
+        if t.id in seen:
+            raise InvalidInput(f"duplicate property id {t.id!r}", field=f"{where}.id")
+        seen.add(t.id)
+        _fraction_field(t.alpha, f"{where}.alpha", high_open=False)
+        alpha = t.alpha if t.alpha is not None else policy["alpha"]
+        if t.kind == "deadlines":
+            for name in ("stl", "signals", "min_slack"):
+                if getattr(t, name) is not None:
+                    raise InvalidInput(f"{name} is only for kind 'stl'", field=f"{where}.{name}")
+            ids = t.jobs if t.jobs is not None else [j.id for j in js.jobs]
+            if not ids:
+                raise InvalidInput("a deadlines property needs at least one job", field=f"{where}.jobs")
+            for k, jid in enumerate(ids):
+                if jid not in index:
+                    raise InvalidInput(f"unknown job id {jid!r}", field=f"{where}.jobs[{k}]")
+            entry: dict[str, Any] = {"id": t.id, "kind": "deadlines", "jobs": list(ids), "alpha": alpha}
+            if analysis is not None:
+                entry["min_slack"] = js.dec(min(analysis.slack[index[jid]] for jid in ids))
+            timing.append(entry)
+        else:
+            if not t.stl:
+                raise InvalidInput("an stl property needs its formula", field=f"{where}.stl")
+            if not t.signals:
+                raise InvalidInput("an stl property needs its signals", field=f"{where}.signals")
+            if t.min_slack is None:
+                raise InvalidInput("an stl property needs its declared min_slack", field=f"{where}.min_slack")
+            if t.jobs is not None:
+                raise InvalidInput("jobs is only for kind 'deadlines'", field=f"{where}.jobs")
+            timing.append({"id": t.id, "kind": "stl", "stl": t.stl, "signals": dict(t.signals),
+                           "min_slack": t.min_slack, "alpha": alpha})
+    probabilistic: list[dict[str, Any]] = []
+    for n, q in enumerate(props.probabilistic):
+        where = f"properties.probabilistic[{n}]"
+        if q.id in seen:
+            raise InvalidInput(f"duplicate property id {q.id!r}", field=f"{where}.id")
+        seen.add(q.id)
+        _fraction_field(q.bound, f"{where}.bound")
+        _fraction_field(q.gamma, f"{where}.gamma")
+        probabilistic.append({"id": q.id, "bound": q.bound,
+                              "gamma": q.gamma if q.gamma is not None else policy["gamma"],
+                              "min_trials": q.min_trials if q.min_trials is not None else policy["min_trials"]})
+    return {"timing": timing, "probabilistic": probabilistic}
+
+
+# ---------------------------------------------------------------- wire forms
+
+def window_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
+    return {"jobs": [js.jobs[i].id for i in w.jobs], "t1": js.dec(w.t1), "t2": js.dec(w.t2),
+            "demand": js.dec(w.demand), "length": js.dec(w.t2 - w.t1), "deficit": js.dec(w.demand - (w.t2 - w.t1))}
+
+
+def hint_json(h: Hint) -> dict[str, Any]:
+    out: dict[str, Any] = {"kind": h.kind}
+    if h.job_id is not None:
+        out["job_id"] = h.job_id
+    if h.jobs is not None:
+        out["jobs"] = list(h.jobs)
+    out["delta"] = h.delta
+    if h.factor is not None:
+        out["factor"] = h.factor
+    if h.new_value is not None:
+        out["new_value"] = h.new_value
+    out.update({"verified": h.verified, "resulting_min_slack": h.resulting_min_slack, "heuristic": h.heuristic})
+    return out
+
+
+def repairs_json(r: RepairResult) -> dict[str, Any]:
+    return {"feasible": r.feasible, "hints": [hint_json(h) for h in r.hints],
+            "plan": None if r.plan is None else [hint_json(h) for h in r.plan], "plan_reason": r.plan_reason}
+
+
+def schedulability_json(js: JobSet, a: pdc.Analysis) -> dict[str, Any]:
+    ids = js.ids
+    return {
+        "feasible": True,
+        "min_slack": js.dec(a.min_slack),
+        "jobs": [{"id": job.id, "release": job.release, "wcet": job.wcet, "deadline": job.deadline,
+                  "finish": js.dec(a.finish[i]), "slack": js.dec(a.slack[i]), "wcet_margin": js.dec(a.wcet_margin[i])}
+                 for i, job in enumerate(js.jobs)],
+        "schedule": [{"job": ids[p.job], "start": js.dec(p.start), "end": js.dec(p.end)} for p in a.schedule],
+    }
+
+
+def rejection_json(d: Rejected) -> dict[str, Any]:
+    js = d.jobset
+    body: dict[str, Any] = {
+        "decision": "rejected",
+        "unsat_core": window_json(js, d.core),
+        "violations": [window_json(js, w) for w in d.analysis.violations],
+        "repair_hints": [hint_json(h) for h in d.repairs.hints],
+        "plan": None if d.repairs.plan is None else [hint_json(h) for h in d.repairs.plan],
+        "plan_reason": d.repairs.plan_reason,
+        "smt2": d.smt.script,
+        "provenance": {"tool": "veriros", "version": app_pkg.__version__, "solver": d.smt.solver,
+                       "encoding": d.smt.encoding, "smt_sha256": d.smt.sha256, "smt_answer": d.smt.answer,
+                       "decided_by": d.decided_by, "check_ms": round(Decimal(d.check_ms), 3)},
+    }
+    return body
+
+
+# ---------------------------------------------------------------- issuance
+
+@dataclass(frozen=True)
+class Answer:
+    """An HTTP-agnostic answer: status code, JSON body, optional Location."""
+
+    status_code: int
+    body: dict[str, Any]
+    location: str | None = None
+
+
+def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca_name: str, now: datetime,
+                  policy: dict[str, Any], properties: dict[str, list[dict[str, Any]]],
+                  supersedes: str | None = None) -> dict[str, Any]:
+    js = decision.jobset
+    iat = int(now.replace(tzinfo=timezone.utc).timestamp())
+    pta_hash = canonical.pta_hash(req.pta if req.pta is not None else canonical.derive_pta(js.jobs, properties))
+    payload: dict[str, Any] = {
+        "iss": ca_name, "sub": req.robot_id, "jti": cert_id, "iat": iat, "exp": iat + req.validity_s,
+        "format": CERT_FORMAT,
+        "mission_id": req.mission_id,
+        "pta": {"hash": pta_hash},
+        "properties": {"schedulability": schedulability_json(js, decision.analysis), **properties},
+        "bindings": {"config_sha256": req.bindings.config_sha256, "jobset_sha256": canonical.jobset_sha256(js.jobs),
+                     "event_map": dict(req.bindings.event_map)},
+        "policy": policy,
+        "provenance": {"tool": "veriros", "version": app_pkg.__version__, "solver": decision.smt.solver,
+                       "encoding": decision.smt.encoding, "smt_sha256": decision.smt.sha256,
+                       "cert_quality": decision.cert_quality, "wcet_method": req.wcet_method,
+                       "check_ms": round(Decimal(decision.check_ms), 3)},
+    }
+    if supersedes is not None:
+        payload["supersedes"] = supersedes
+    return payload
+
+
+def new_certificate_id() -> str:
+    return "cert_" + secrets.token_hex(12)
+
+
+def evaluate(req: AdmissionRequest, *, max_jobs: int, opts: GateOptions) -> tuple[Admitted | Rejected, dict[str, Any]]:
+    """Validate and decide, without touching storage (so a bad request stores nothing)."""
+    js = validate_jobs(req.jobs, max_jobs)
+    policy = resolve_policy(req.policy)
+    resolve_properties(req.properties, js, None, policy)      # validate before spending solver time
+    return decide(js, opts), policy
+
+
+def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision: Admitted, policy: dict[str, Any], *,
+          ca_name: str, supersedes: str | None = None) -> tuple[Certificate, dict[str, Any]]:
+    """Sign and stage a certificate row in `session` (the caller commits)."""
+    now = utcnow()                      # stored with microseconds: it orders the certificate list
+    cert_id = new_certificate_id()
+    properties = resolve_properties(req.properties, decision.jobset, decision.analysis, policy)
+    payload = build_payload(req, decision, cert_id=cert_id, ca_name=ca_name, now=now, policy=policy,
+                            properties=properties, supersedes=supersedes)
+    token = jws.sign(payload, typ=CERT_TYP, keystore=keystore)
+    row = Certificate(id=cert_id, robot_id=req.robot_id, mission_id=req.mission_id, jws=token,
+                      payload_json=jsonio.dumps(payload), pta_hash=payload["pta"]["hash"],
+                      config_sha256=req.bindings.config_sha256,
+                      jobset_sha256=payload["bindings"]["jobset_sha256"],
+                      cert_quality=decision.cert_quality, smt_script=decision.smt.script, issued_at=now,
+                      expires_at=now + timedelta(seconds=req.validity_s), supersedes=supersedes)
+    session.add(row)
+    return row, payload
+
+
+def certificate_json(row: Certificate, status: str | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"id": row.id, "jws": row.jws, "payload": jsonio.loads(row.payload_json)}
+    if status is not None:
+        out["status"] = status
+    return out
+
+
+def admitted_answer(row: Certificate, payload: dict[str, Any]) -> Answer:
+    return Answer(201, {"decision": "admitted", "certificate": {"id": row.id, "jws": row.jws, "payload": payload}},
+                  location=f"/v1/certificates/{row.id}")
+
+
+def _replay(session: Session, key: str, request_sha256: str) -> Answer | None:
+    rec = session.get(IdempotencyRecord, key)
+    if rec is None:
+        return None
+    if rec.request_sha256 != request_sha256:
+        raise InvalidInput("Idempotency-Key was already used with a different request body",
+                           field="Idempotency-Key")
+    return Answer(rec.status_code, jsonio.loads(rec.response_body), rec.location)
+
+
+def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jobs: int, opts: GateOptions,
+          ca_name: str, idempotency_key: str | None = None, raw_body: bytes = b"") -> Answer:
+    """POST /v1/admissions: 201 with a certificate, or 200 with the rejection (SPEC §8)."""
+    request_sha256 = hashlib.sha256(raw_body).hexdigest()
+    if idempotency_key is not None:
+        if not 1 <= len(idempotency_key) <= 255:
+            raise InvalidInput("Idempotency-Key must be 1 to 255 characters", field="Idempotency-Key")
+        replay = _replay(session, idempotency_key, request_sha256)
+        if replay is not None:
+            return replay
+    decision, policy = evaluate(req, max_jobs=max_jobs, opts=opts)
+    if isinstance(decision, Rejected):
+        answer = Answer(200, rejection_json(decision))
+    else:
+        row, payload = issue(session, keystore, req, decision, policy, ca_name=ca_name)
+        answer = admitted_answer(row, payload)
+        on_certificate_issued(session, row, payload)
+    if idempotency_key is not None:
+        session.add(IdempotencyRecord(key=idempotency_key, request_sha256=request_sha256,
+                                      status_code=answer.status_code, response_body=jsonio.dumps(answer.body),
+                                      location=answer.location, created_at=utcnow()))
+    try:
+        session.commit()
+    except IntegrityError:
+        # A concurrent request with the same Idempotency-Key won the race: answer what it answered.
+        session.rollback()
+        replay = _replay(session, idempotency_key, request_sha256) if idempotency_key is not None else None
+        if replay is None:
+            raise
+        return replay
+    return answer
+
+
+def on_certificate_issued(session: Session, row: Certificate, payload: dict[str, Any]) -> None:
+    """Hook inside the issuing transaction: the ledger records the admission here (SPEC §6)."""
+
+
+# ---------------------------------------------------------------- reads
+
+def get_certificate(session: Session, cert_id: str) -> Certificate:
+    row = session.get(Certificate, cert_id)
+    if row is None:
+        raise NotFound(f"no certificate {cert_id}", field="id")
+    return row
+
+
+def certificate_status(session: Session, row: Certificate, now: datetime | None = None) -> str:
+    """The status a client sees: `expired` once exp has passed, else the policy's status."""
+    now = now or utcnow()
+    if row.expires_at <= now:
+        return "expired"
+    return "valid"
+
+
+def list_certificates(session: Session, *, robot_id: str | None, mission_id: str | None, status: str | None,
+                      limit: int, cursor: str | None) -> tuple[list[tuple[Certificate, str]], str | None]:
+    """Keyset pagination in issue order; `cursor` is the last id of the previous page."""
+    q = select(Certificate).order_by(Certificate.issued_at, Certificate.id)  # type: ignore[arg-type]
+    if robot_id is not None:
+        q = q.where(Certificate.robot_id == robot_id)
+    if mission_id is not None:
+        q = q.where(Certificate.mission_id == mission_id)
+    if cursor is not None:
+        last = session.get(Certificate, cursor)
+        if last is None:
+            raise InvalidInput("unknown cursor", field="cursor")
+        q = q.where((Certificate.issued_at > last.issued_at)  # type: ignore[operator]
+                    | ((Certificate.issued_at == last.issued_at) & (Certificate.id > last.id)))  # type: ignore[operator]
+    out: list[tuple[Certificate, str]] = []
+    now = utcnow()
+    for row in session.exec(q):
+        st = certificate_status(session, row, now)
+        if status is not None and st != status:
+            continue
+        out.append((row, st))
+        if len(out) > limit:
+            break
+    more = len(out) > limit
+    out = out[:limit]
+    return out, (out[-1][0].id if more and out else None)

@@ -1,0 +1,1 @@
+"""HTTP layer: thin routes, wire schemas, dependencies and the error table."""

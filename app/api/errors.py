@@ -1,0 +1,117 @@
+"""The one place where domain errors become HTTP answers. Every error body is {"error": {"code", "message"}}."""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+from app import errors
+from app.api.responses import JSONResponse
+
+log = logging.getLogger("veriros.api")
+
+STATUS: dict[type[errors.VerirosError], int] = {
+    errors.InvalidInput: 422,
+    errors.NotFound: 404,
+    errors.Conflict: 409,
+    errors.Unauthenticated: 401,
+    errors.Forbidden: 403,
+    errors.StorageUnavailable: 503,
+    errors.InternalError: 500,
+    errors.VerificationFailed: 422,
+}
+
+
+def error_response(status: int, code: str, message: str, *, field: str | None = None,
+                   error_id: str | None = None, headers: dict[str, str] | None = None) -> Response:
+    body: dict[str, Any] = {"code": code, "message": message}
+    if field is not None:
+        body["field"] = field
+    if error_id is not None:
+        body["error_id"] = error_id
+    return JSONResponse({"error": body}, status_code=status, headers=headers)
+
+
+def _status_for(exc: errors.VerirosError) -> int:
+    if exc.code == "unsupported_media_type":
+        return 415
+    for cls in type(exc).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]  # type: ignore[index]
+    return 400
+
+
+def _loc_text(loc: tuple[Any, ...] | list[Any]) -> str:
+    parts: list[str] = []
+    for p in loc:
+        if isinstance(p, int):
+            parts.append(f"[{p}]")
+        else:
+            parts.append(("." if parts else "") + str(p))
+    return "".join(parts)
+
+
+def validation_message(exc: RequestValidationError, body: Any) -> tuple[str, str]:
+    """(field, message) for the first validation error, naming the job id where the field is a job's."""
+    err = exc.errors()[0]
+    loc = [p for p in err.get("loc", ()) if p != "body"]
+    field = _loc_text(loc) or "body"
+    msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+    if len(loc) >= 2 and loc[0] == "jobs" and isinstance(loc[1], int) and isinstance(body, dict):
+        jobs = body.get("jobs")
+        if isinstance(jobs, list) and loc[1] < len(jobs) and isinstance(jobs[loc[1]], dict):
+            jid = jobs[loc[1]].get("id")
+            if isinstance(jid, str):
+                return field, f"job {jid!r}: {field}: {msg}"
+    if err.get("type") == "missing":
+        return field, f"{field}: field required"
+    if err.get("type") == "extra_forbidden":
+        return field, f"{field}: unknown field"
+    return field, f"{field}: {msg}"
+
+
+def domain_error_response(exc: errors.VerirosError) -> Response:
+    status = _status_for(exc)
+    error_id = getattr(exc, "error_id", None)
+    message = exc.message
+    if exc.field and exc.field not in message:
+        message = f"{exc.field}: {message}"
+    return error_response(status, exc.code, message, field=exc.field, error_id=error_id)
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(errors.VerirosError)
+    async def _domain(_req: Request, exc: errors.VerirosError) -> Response:
+        return domain_error_response(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(req: Request, exc: RequestValidationError) -> Response:
+        body = getattr(req.state, "json_body", None)
+        field, message = validation_message(exc, body)
+        return error_response(422, "invalid_input", message, field=field)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_req: Request, exc: StarletteHTTPException) -> Response:
+        code = {404: "not_found", 405: "method_not_allowed", 413: "payload_too_large",
+                415: "unsupported_media_type"}.get(exc.status_code, "http_error")
+        return error_response(exc.status_code, code, str(exc.detail), headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(OperationalError)
+    async def _storage(_req: Request, exc: OperationalError) -> Response:
+        # Disk full, read-only database, lock timeout: the data already stored is intact; say so, not 500.
+        log.error("storage unavailable: %s", exc.orig)
+        return error_response(503, "storage_unavailable", f"storage unavailable: {exc.orig}",
+                              headers={"Retry-After": "5"})
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_req: Request, exc: Exception) -> Response:
+        error_id = uuid.uuid4().hex
+        log.exception("unexpected error (error id %s)", error_id)
+        return error_response(500, "internal_error", "internal error; see the server log", error_id=error_id)

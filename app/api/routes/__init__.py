@@ -1,0 +1,1 @@
+"""Route modules; each is thin: parse, call one service function, map the result."""

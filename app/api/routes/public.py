@@ -1,0 +1,33 @@
+"""Endpoints anyone may call: JWKS, health, Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import text
+from starlette.responses import Response
+
+import app as app_pkg
+from app.api.deps import KeyStoreDep, ReadSessionDep
+from app.api.responses import JSONResponse
+from app.api.schemas import HealthResponse
+
+router = APIRouter(tags=["public"])
+
+
+@router.get("/.well-known/jwks.json")
+def jwks(keystore: KeyStoreDep) -> Response:
+    """Every public key the CA has signed with (RFC 7517); old keys stay so old certificates verify."""
+    return JSONResponse(keystore.jwks(), headers={"Cache-Control": "max-age=300"})
+
+
+@router.get("/healthz", response_model=HealthResponse)
+def healthz(session: ReadSessionDep) -> Response:
+    session.exec(text("SELECT 1"))  # type: ignore[call-overload]
+    return JSONResponse({"status": "ok", "version": app_pkg.__version__})
+
+
+@router.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+def metrics(request: Request) -> Response:
+    """Prometheus text exposition of this process's counters and histograms."""
+    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

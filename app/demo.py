@@ -1,0 +1,188 @@
+"""`veriros demo`: the paper's Table 1 (SPEC §11) end to end through a real `veriros serve` on a temporary directory."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from decimal import Decimal
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from app import jsonio
+
+CASES = Path(__file__).resolve().parent / "paper_cases.json"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class _Service:
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = data_dir
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.exe = str(Path(sys.executable).with_name("veriros"))
+        self.log = open(data_dir / "serve.log", "ab")
+        self.proc = subprocess.Popen([self.exe, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                                      "--data-dir", str(data_dir)], stdout=self.log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"veriros serve exited: {(data_dir / 'serve.log').read_text()[-2000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1, trust_env=False).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError("veriros serve did not come up within 30 s")
+
+    def token(self, role: str, robot_id: str | None = None) -> str:
+        cmd = [self.exe, "token", "create", "--role", role, "--data-dir", str(self.data_dir)]
+        if robot_id:
+            cmd += ["--robot-id", robot_id]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        return out.stdout.strip().splitlines()[-1]
+
+    def client(self, token: str) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=60,
+                            trust_env=False)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+
+
+def _json(resp: httpx.Response) -> dict[str, Any]:
+    body = jsonio.loads(resp.content)
+    return body if isinstance(body, dict) else {}
+
+
+def _wait_evaluated(fleet: httpx.Client, cert_id: str, seq: int, timeout: float = 5.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    body: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        body = _json(fleet.get(f"/v1/certificates/{cert_id}/status"))
+        if isinstance(body.get("evaluated_through"), int) and body["evaluated_through"] >= seq:
+            return body
+        time.sleep(0.05)
+    raise RuntimeError(f"the policy did not evaluate ledger seq {seq} within {timeout} s")
+
+
+def _post_evidence(robot: httpx.Client, cert: dict[str, Any], tuples: list[dict[str, Any]]) -> list[int]:
+    """Post tuples one request each (seq 1, 2, ...); return the ledger head seq after each."""
+    pay = cert["payload"]
+    heads = []
+    for i, t in enumerate(tuples, start=1):
+        tup = {"seq": i, "t": i, "pta_hash": pay["pta"]["hash"], "config_sha256": pay["bindings"]["config_sha256"],
+               "diag": {}, **t}
+        r = robot.post(f"/v1/certificates/{cert['id']}/evidence", content=jsonio.dumps({"tuples": [tup]}),
+                       headers={"Content-Type": "application/json"})
+        if r.status_code != 202:
+            raise RuntimeError(f"evidence tuple {i} refused: HTTP {r.status_code} {r.text[:200]}")
+        heads.append(_json(r)["ledger_head"]["seq"])
+    return heads
+
+
+def case_a(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
+    r = fleet.post("/v1/admissions", content=json.dumps(case["request"]), headers={"Content-Type": "application/json"})
+    body = _json(r)
+    if r.status_code != 201:
+        return "ERROR", f"HTTP {r.status_code}", False
+    cert = body["certificate"]
+    ms = cert["payload"]["properties"]["schedulability"]["min_slack"]
+    robot = svc.client(svc.token("robot", case["request"]["robot_id"]))
+    ev = case["evidence"]
+    heads = _post_evidence(robot, cert, [{"property_id": ev["property_id"], **t} for t in ev["tuples"]])
+    st = _wait_evaluated(fleet, cert["id"], heads[-1])
+    ok = Decimal(str(ms)) == Decimal("2.4") and st["status"] == "valid"
+    return "PASS", f"certificate {cert['id']} issued, min_slack = {ms} s, {st['status']} after " \
+                   f"{len(heads)} evidence tuples", ok
+
+
+def case_b(fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
+    r = fleet.post("/v1/admissions", content=json.dumps(case["request"]), headers={"Content-Type": "application/json"})
+    body = _json(r)
+    if r.status_code != 200 or body.get("decision") != "rejected":
+        return "ERROR", f"HTTP {r.status_code}", False
+    core = body["unsat_core"]
+    hint = next((h for h in body["repair_hints"] if h["kind"] == "extend_deadline" and h["verified"]), None)
+    paper = next((h for h in body["repair_hints"] if h.get("heuristic") == "paper"), None)
+    text = (f"core {','.join(core['jobs'])}: window demand {core['demand']} s in {core['length']} s; "
+            f"deficit {core['deficit']} s")
+    if hint:
+        text += (f"; extend_deadline {hint['job_id']} +{hint['delta']} s re-checked feasible "
+                 f"(min_slack {hint['resulting_min_slack']})")
+    if paper:
+        text += f"; paper heuristic: {paper['job_id']} +{paper['delta']} s"
+    ok = Decimal(str(core["deficit"])) == Decimal("2.4") and hint is not None
+    return "UNSAT", text, ok
+
+
+def case_c(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
+    r = fleet.post("/v1/admissions", content=json.dumps(case["request"]), headers={"Content-Type": "application/json"})
+    if r.status_code != 201:
+        return "ERROR", f"HTTP {r.status_code}", False
+    cert = _json(r)["certificate"]
+    robot = svc.client(svc.token("robot", case["request"]["robot_id"]))
+    ev = case["evidence"]
+    tuples = [{"property_id": ev["property_id"], "counters": ev["counters_per_tuple"]}] * ev["tuples"]
+    heads = _post_evidence(robot, cert, tuples)
+    revoked_at = None
+    for i, seq in enumerate(heads, start=1):
+        st = _wait_evaluated(fleet, cert["id"], seq)
+        if st["status"] == "revoked" and revoked_at is None:
+            revoked_at = i
+    final = _json(fleet.get(f"/v1/certificates/{cert['id']}/status"))
+    c = ev["counters_per_tuple"]
+    rate = Decimal(c["failures"]) / Decimal(c["trials"])
+    bound = case["request"]["properties"]["probabilistic"][0]["bound"]
+    k = case["request"]["policy"]["k"]
+    text = (f"observed p_fail = {rate} (bound {bound}) -> {final['status']} ({final.get('reason')}) "
+            f"at tuple {revoked_at} after k = {k} failing observations")
+    return "REVOKE", text, final["status"] == "revoked"
+
+
+def run_demo(keep: bool = False) -> int:
+    cases = json.loads(CASES.read_text())["cases"]
+    tmp = Path(tempfile.mkdtemp(prefix="veriros-demo-"))
+    rows: list[tuple[str, int, str, str, bool]] = []
+    svc = _Service(tmp)
+    try:
+        fleet = svc.client(svc.token("fleet"))
+        for name, fn in (("A", lambda: case_a(svc, fleet, cases["A"])), ("B", lambda: case_b(fleet, cases["B"])),
+                         ("C", lambda: case_c(svc, fleet, cases["C"]))):
+            try:
+                outcome, metric, ok = fn()
+            except (RuntimeError, httpx.HTTPError, KeyError) as exc:
+                outcome, metric, ok = "ERROR", str(exc), False
+            rows.append((name, len(cases[name]["request"]["jobs"]), outcome, metric, ok))
+    finally:
+        svc.stop()
+        if keep:
+            print(f"data directory kept: {tmp}")
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+    print("Table 1 (VeriROS paper, reproduced through the HTTP API)")
+    print(f"{'case':<5} {'waypoints':<10} {'outcome':<8} key metric")
+    for name, n, outcome, metric, ok in rows:
+        print(f"{name:<5} {n:<10} {outcome:<8} {metric}{'' if ok else '   <-- NOT AS EXPECTED'}")
+    return 0 if all(r[4] for r in rows) else 1

@@ -1,0 +1,49 @@
+"""Tables of the CA itself: API tokens, certificates and idempotency records (schema: migrations/)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlmodel import Field, SQLModel
+
+
+class ApiToken(SQLModel, table=True):
+    __tablename__ = "api_tokens"
+
+    id: str = Field(primary_key=True)                 # public part of the token, e.g. "tk_ab12..."
+    secret_sha256: str                                # hex SHA-256 of the secret part; the secret is never stored
+    role: str                                         # admin | fleet | auditor | robot
+    robot_id: str | None = None                       # robot tokens only
+    label: str | None = None
+    created_at: datetime
+    revoked_at: datetime | None = None
+
+
+class Certificate(SQLModel, table=True):
+    __tablename__ = "certificates"
+
+    id: str = Field(primary_key=True)
+    robot_id: str = Field(index=True)
+    mission_id: str | None = Field(default=None, index=True)
+    jws: str
+    payload_json: str                                 # the signed payload, canonical numbers preserved
+    pta_hash: str
+    config_sha256: str | None = None
+    jobset_sha256: str
+    cert_quality: str
+    smt_script: str
+    issued_at: datetime
+    expires_at: datetime
+    supersedes: str | None = None
+    superseded_by: str | None = None
+
+
+class IdempotencyRecord(SQLModel, table=True):
+    __tablename__ = "idempotency_records"
+
+    key: str = Field(primary_key=True)                # "<token id>:<Idempotency-Key header>"
+    request_sha256: str
+    status_code: int
+    response_body: str
+    location: str | None = None
+    created_at: datetime
