@@ -6,8 +6,11 @@ scaling every value of a job set by one power of ten, so all its arithmetic is e
 
 from __future__ import annotations
 
-from decimal import Decimal, InvalidOperation
+from decimal import Context, Decimal, InvalidOperation
 from typing import Any
+
+# normalize() under the default context rounds to 28 digits; this one is wide enough for any value we make.
+_EXACT = Context(prec=100000)
 
 MAX_SIGNIFICANT_DIGITS = 18
 MAX_MAGNITUDE = Decimal(10) ** 12
@@ -42,7 +45,7 @@ def to_decimal(value: Any) -> Decimal:
         raise NumberError("must be finite")
     if abs(d) >= MAX_MAGNITUDE:
         raise NumberError("must be below 10^12 in magnitude")
-    digits = d.normalize().as_tuple().digits if d != 0 else (0,)
+    digits = d.normalize(_EXACT).as_tuple().digits if d != 0 else (0,)
     if len(digits) > MAX_SIGNIFICANT_DIGITS:
         raise NumberError(f"has more than {MAX_SIGNIFICANT_DIGITS} significant digits")
     return d
@@ -52,7 +55,7 @@ def canonical_text(d: Decimal) -> str:
     """Plain notation, no exponent, no trailing zeros or point, -0 as 0 (SPEC §1): `2.4`, `3`, `0.0000001`."""
     if d == 0:
         return "0"
-    n = d.normalize()
+    n = d.normalize(_EXACT)
     sign, digits, exp = n.as_tuple()
     assert isinstance(exp, int)
     s = "".join(map(str, digits))
@@ -71,7 +74,7 @@ def decimals_of(d: Decimal) -> int:
     """Number of digits after the point in the shortest exact form (0 for integers)."""
     if d == 0:
         return 0
-    exp = d.normalize().as_tuple().exponent
+    exp = d.normalize(_EXACT).as_tuple().exponent
     assert isinstance(exp, int)
     return max(0, -exp)
 
@@ -112,9 +115,3 @@ def from_scaled(v: int, places: int) -> Decimal:
         return Decimal(0)
     sign = 1 if v < 0 else 0
     return Decimal((sign, tuple(int(ch) for ch in str(abs(v))), -places)).normalize(_EXACT)
-
-
-# normalize() under the default context rounds to 28 digits; use a context wide enough for any scaled value.
-from decimal import Context as _Context  # noqa: E402
-
-_EXACT = _Context(prec=100000)

@@ -19,6 +19,9 @@ def run_migrations_online() -> None:
     with engine.connect() as connection:
         if connection.dialect.name == "sqlite":
             connection.exec_driver_sql("PRAGMA journal_mode=WAL")
+            # End the implicit transaction SQLAlchemy began for the PRAGMA; otherwise Alembic joins it and
+            # never commits its version row.
+            connection.commit()
         context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True)
         with context.begin_transaction():
             context.run_migrations()
