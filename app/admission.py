@@ -12,6 +12,7 @@ from datetime import datetime, timedelta, timezone
 from decimal import Decimal
 from typing import Any, Sequence
 
+from simplejson import RawJSON
 from sqlalchemy.exc import IntegrityError
 from sqlmodel import Session, select
 
@@ -23,6 +24,7 @@ from app.certs.keys import KeyStore
 from app.errors import InvalidInput, NotFound
 from app.gate import pdc
 from app.gate.model import Job, JobSet
+from app.jsonio import raw_number
 from app.gate.repair import Hint, RepairResult
 from app.gate.service import Admitted, GateOptions, Rejected, decide
 from app.models import Certificate, IdempotencyRecord
@@ -166,14 +168,18 @@ def repairs_json(r: RepairResult) -> dict[str, Any]:
 
 
 def schedulability_json(js: JobSet, a: pdc.Analysis) -> dict[str, Any]:
-    ids = js.ids
+    """The schedulability property; numbers are written straight from the scaled integers (fast at 10^5 jobs)."""
+    ids, p = js.ids, js.places
+    r, c, d = js.r, js.c, js.d
     return {
         "feasible": True,
-        "min_slack": js.dec(a.min_slack),
-        "jobs": [{"id": job.id, "release": job.release, "wcet": job.wcet, "deadline": job.deadline,
-                  "finish": js.dec(a.finish[i]), "slack": js.dec(a.slack[i]), "wcet_margin": js.dec(a.wcet_margin[i])}
-                 for i, job in enumerate(js.jobs)],
-        "schedule": [{"job": ids[p.job], "start": js.dec(p.start), "end": js.dec(p.end)} for p in a.schedule],
+        "min_slack": raw_number(a.min_slack, p),
+        "jobs": [{"id": ids[i], "release": raw_number(r[i], p), "wcet": raw_number(c[i], p),
+                  "deadline": raw_number(d[i], p), "finish": raw_number(a.finish[i], p),
+                  "slack": raw_number(a.slack[i], p), "wcet_margin": raw_number(a.wcet_margin[i], p)}
+                 for i in range(len(ids))],
+        "schedule": [{"job": ids[x.job], "start": raw_number(x.start, p), "end": raw_number(x.end, p)}
+                     for x in a.schedule],
     }
 
 
@@ -250,9 +256,10 @@ def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision:
     properties = resolve_properties(req.properties, decision.jobset, decision.analysis, policy)
     payload = build_payload(req, decision, cert_id=cert_id, ca_name=ca_name, now=now, policy=policy,
                             properties=properties, supersedes=supersedes)
-    token = jws.sign(payload, typ=CERT_TYP, keystore=keystore)
+    payload_text = jsonio.dumps(payload)          # encoded once: signed, stored and answered as these bytes
+    token = jws.sign_encoded(payload_text.encode("utf-8"), typ=CERT_TYP, keystore=keystore)
     row = Certificate(id=cert_id, robot_id=req.robot_id, mission_id=req.mission_id, jws=token,
-                      payload_json=jsonio.dumps(payload), pta_hash=payload["pta"]["hash"],
+                      payload_json=payload_text, pta_hash=payload["pta"]["hash"],
                       config_sha256=req.bindings.config_sha256,
                       jobset_sha256=payload["bindings"]["jobset_sha256"],
                       cert_quality=decision.cert_quality, smt_script=decision.smt.script, issued_at=now,
@@ -262,14 +269,14 @@ def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision:
 
 
 def certificate_json(row: Certificate, status: str | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"id": row.id, "jws": row.jws, "payload": jsonio.loads(row.payload_json)}
+    out: dict[str, Any] = {"id": row.id, "jws": row.jws, "payload": RawJSON(row.payload_json)}
     if status is not None:
         out["status"] = status
     return out
 
 
-def admitted_answer(row: Certificate, payload: dict[str, Any]) -> Answer:
-    return Answer(201, {"decision": "admitted", "certificate": {"id": row.id, "jws": row.jws, "payload": payload}},
+def admitted_answer(row: Certificate) -> Answer:
+    return Answer(201, {"decision": "admitted", "certificate": certificate_json(row)},
                   location=f"/v1/certificates/{row.id}")
 
 
@@ -298,7 +305,7 @@ def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jo
         answer = Answer(200, rejection_json(decision))
     else:
         row, payload = issue(session, keystore, req, decision, policy, ca_name=ca_name)
-        answer = admitted_answer(row, payload)
+        answer = admitted_answer(row)
         on_certificate_issued(session, row, payload)
     if idempotency_key is not None:
         session.add(IdempotencyRecord(key=idempotency_key, request_sha256=request_sha256,
@@ -318,6 +325,9 @@ def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jo
 
 def on_certificate_issued(session: Session, row: Certificate, payload: dict[str, Any]) -> None:
     """Hook inside the issuing transaction: the ledger records the admission here (SPEC §6)."""
+    from app.ledger import service as ledger_service  # ledger hook (issue 3)
+
+    ledger_service.record_admission(session, row, payload)
 
 
 # ---------------------------------------------------------------- reads
@@ -331,10 +341,9 @@ def get_certificate(session: Session, cert_id: str) -> Certificate:
 
 def certificate_status(session: Session, row: Certificate, now: datetime | None = None) -> str:
     """The status a client sees: `expired` once exp has passed, else the policy's status."""
-    now = now or utcnow()
-    if row.expires_at <= now:
-        return "expired"
-    return "valid"
+    from app.ledger import service as ledger_service  # ledger hook (issue 3): the status table, expiry applied
+
+    return ledger_service.current_status(session.connection(), row.id, row.expires_at, now or utcnow())
 
 
 def list_certificates(session: Session, *, robot_id: str | None, mission_id: str | None, status: str | None,

@@ -6,9 +6,10 @@ from decimal import Decimal
 from typing import Any
 
 import simplejson
+from simplejson import RawJSON
 
 from app.errors import InvalidInput
-from app.numbers import JsonDecimal
+from app.numbers import canonical_text, scaled_text
 
 MAX_DEPTH = 64
 
@@ -17,7 +18,8 @@ def _refuse_constant(name: str) -> Any:
     raise InvalidInput(f"JSON constant {name} is not allowed; numbers must be finite", field="body")
 
 
-def _depth_ok(obj: Any, limit: int) -> bool:
+def depth_ok(obj: Any, limit: int = MAX_DEPTH) -> bool:
+    """Whether a free-form value (a PTA, diagnostics) nests at most `limit` levels (checked where one is kept)."""
     stack = [(obj, 1)]
     while stack:
         o, d = stack.pop()
@@ -44,28 +46,27 @@ def loads(data: bytes | str) -> Any:
     except InvalidInput:
         raise
     except RecursionError as exc:
-        raise InvalidInput(f"JSON nested deeper than {MAX_DEPTH} levels", field="body") from exc
+        raise InvalidInput("JSON nested too deeply", field="body") from exc
     except (ValueError, TypeError) as exc:
         raise InvalidInput(f"request body is not valid JSON: {exc}", field="body") from exc
-    if not _depth_ok(obj, MAX_DEPTH):
-        raise InvalidInput(f"JSON nested deeper than {MAX_DEPTH} levels", field="body")
     return obj
 
 
-def canonicalize_numbers(obj: Any) -> Any:
-    """Every Decimal (at any depth) as JsonDecimal, so it is written in canonical decimal text."""
-    if isinstance(obj, Decimal):
-        return obj if isinstance(obj, JsonDecimal) else JsonDecimal(obj)
-    if isinstance(obj, dict):
-        return {k: canonicalize_numbers(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [canonicalize_numbers(v) for v in obj]
-    return obj
+def _encode_default(o: Any) -> Any:
+    if isinstance(o, Decimal):
+        return RawJSON(canonical_text(o))
+    raise TypeError(f"cannot write a value of type {type(o).__name__} as JSON")
+
+
+def raw_number(v: int, places: int) -> RawJSON:
+    """A scaled integer as a JSON number in canonical decimal text, without going through Decimal."""
+    return RawJSON(scaled_text(v, places))
 
 
 def dumps(obj: Any) -> str:
-    """Compact JSON text; Decimals as canonical JSON numbers."""
-    return simplejson.dumps(canonicalize_numbers(obj), use_decimal=True, separators=(",", ":"), ensure_ascii=False)
+    """Compact JSON text; Decimals as canonical JSON numbers (`2.4`, never `2.40` or `1E-7`); RawJSON verbatim."""
+    return simplejson.dumps(obj, use_decimal=False, default=_encode_default, separators=(",", ":"),
+                            ensure_ascii=False, allow_nan=False)
 
 
 def dumps_bytes(obj: Any) -> bytes:

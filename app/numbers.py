@@ -10,7 +10,7 @@ from decimal import Context, Decimal, InvalidOperation
 from typing import Any
 
 # normalize() under the default context rounds to 28 digits; this one is wide enough for any value we make.
-_EXACT = Context(prec=100000)
+EXACT = Context(prec=100000)
 
 MAX_SIGNIFICANT_DIGITS = 18
 MAX_MAGNITUDE = Decimal(10) ** 12
@@ -45,7 +45,7 @@ def to_decimal(value: Any) -> Decimal:
         raise NumberError("must be finite")
     if abs(d) >= MAX_MAGNITUDE:
         raise NumberError("must be below 10^12 in magnitude")
-    digits = d.normalize(_EXACT).as_tuple().digits if d != 0 else (0,)
+    digits = d.normalize(EXACT).as_tuple().digits if d != 0 else (0,)
     if len(digits) > MAX_SIGNIFICANT_DIGITS:
         raise NumberError(f"has more than {MAX_SIGNIFICANT_DIGITS} significant digits")
     return d
@@ -55,7 +55,7 @@ def canonical_text(d: Decimal) -> str:
     """Plain notation, no exponent, no trailing zeros or point, -0 as 0 (SPEC §1): `2.4`, `3`, `0.0000001`."""
     if d == 0:
         return "0"
-    n = d.normalize(_EXACT)
+    n = d.normalize(EXACT)
     sign, digits, exp = n.as_tuple()
     assert isinstance(exp, int)
     s = "".join(map(str, digits))
@@ -74,23 +74,20 @@ def decimals_of(d: Decimal) -> int:
     """Number of digits after the point in the shortest exact form (0 for integers)."""
     if d == 0:
         return 0
-    exp = d.normalize(_EXACT).as_tuple().exponent
+    exp = d.normalize(EXACT).as_tuple().exponent
     assert isinstance(exp, int)
     return max(0, -exp)
 
 
-class JsonDecimal(Decimal):
-    """A Decimal whose text is canonical (SPEC §1), so the JSON encoder writes `2.4`, never `2.40` or `1E-7`."""
-
-    def __str__(self) -> str:
-        return canonical_text(self)
-
-    __repr__ = __str__
-
-
-def json_number(d: Decimal | int) -> JsonDecimal:
-    """Wrap a value so responses write it as a JSON number in canonical decimal text."""
-    return JsonDecimal(canonical_text(Decimal(d)))
+def scaled_text(v: int, places: int) -> str:
+    """Canonical decimal text of `v / 10**places` straight from the integer (the hot path of big responses)."""
+    if places == 0:
+        return str(v)
+    q, rem = divmod(-v if v < 0 else v, 10**places)
+    sign = "-" if v < 0 else ""
+    if rem == 0:
+        return f"{sign}{q}"
+    return f"{sign}{q}.{rem:0{places}d}".rstrip("0")
 
 
 def to_scaled(d: Decimal, places: int) -> int:
@@ -114,4 +111,4 @@ def from_scaled(v: int, places: int) -> Decimal:
     if v == 0:
         return Decimal(0)
     sign = 1 if v < 0 else 0
-    return Decimal((sign, tuple(int(ch) for ch in str(abs(v))), -places)).normalize(_EXACT)
+    return Decimal((sign, tuple(int(ch) for ch in str(abs(v))), -places)).normalize(EXACT)

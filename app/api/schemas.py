@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema, field_validator
 
+from app.jsonio import MAX_DEPTH, depth_ok
 from app.numbers import NumberError, to_decimal
 
 
@@ -81,6 +82,13 @@ class AdmissionRequest(Strict):
     wcet_method: Literal["measured", "static", "hybrid"] = "measured"
     policy: PolicyIn = Field(default_factory=PolicyIn)
     validity_s: int = Field(default=86400, ge=1, le=10 * 365 * 86400)
+
+    @field_validator("pta")
+    @classmethod
+    def _pta_depth(cls, pta: dict[str, Any] | None) -> dict[str, Any] | None:
+        if pta is not None and not depth_ok(pta):
+            raise ValueError(f"nests deeper than {MAX_DEPTH} levels")
+        return pta
 
     @field_validator("jobs")
     @classmethod

@@ -112,8 +112,15 @@ def sign(payload: Mapping[str, Any], *, typ: str, keystore: SigningKeySource) ->
     """Compact JWS of `payload` with header {alg: EdDSA, kid, typ}, signed by the keystore's current key."""
     if typ not in TYPS:
         raise ValueError(f"unknown token typ {typ!r}; expected one of {sorted(TYPS)}")
+    return sign_encoded(payload_json(payload), typ=typ, keystore=keystore)
+
+
+def sign_encoded(data: bytes, *, typ: str, keystore: SigningKeySource) -> str:
+    """Compact JWS over payload bytes the caller already encoded (so a large payload is encoded only once)."""
+    if typ not in TYPS:
+        raise ValueError(f"unknown token typ {typ!r}; expected one of {sorted(TYPS)}")
     kid, key = keystore.current()
-    return _JWS.encode(payload_json(payload), key, algorithm=ALG, headers={"kid": kid, "typ": typ})
+    return _JWS.encode(data, key, algorithm=ALG, headers={"kid": kid, "typ": typ})
 
 
 # -- verification ---------------------------------------------------------------------------------------

@@ -10,7 +10,21 @@ from dataclasses import dataclass, field
 from decimal import Decimal
 from typing import Iterable, Sequence
 
-from app.numbers import decimals_of, from_scaled, to_scaled
+from app.numbers import EXACT, decimals_of, from_scaled, to_scaled
+
+
+def _places(v: Decimal) -> int:
+    """Digits after the point as written (trailing zeros included: a finer scale is harmless, and str() is fast)."""
+    text = str(v)
+    if "E" in text or "e" in text:
+        return decimals_of(v)
+    point = text.find(".")
+    return 0 if point < 0 else len(text) - point - 1
+
+
+def _scale(v: Decimal, places: int) -> int:
+    # scaleb only moves the exponent; the exact context keeps any coefficient unrounded.
+    return int(v.scaleb(places, EXACT))
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,13 +54,16 @@ class JobSet:
         jobs = tuple(jobs)
         places = 0
         for j in jobs:
-            places = max(places, decimals_of(j.release), decimals_of(j.wcet), decimals_of(j.deadline))
+            for v in (j.release, j.wcet, j.deadline):
+                p = _places(v)
+                if p > places:
+                    places = p
         return cls(
             jobs=jobs,
             places=places,
-            r=tuple(to_scaled(j.release, places) for j in jobs),
-            c=tuple(to_scaled(j.wcet, places) for j in jobs),
-            d=tuple(to_scaled(j.deadline, places) for j in jobs),
+            r=tuple(_scale(j.release, places) for j in jobs),
+            c=tuple(_scale(j.wcet, places) for j in jobs),
+            d=tuple(_scale(j.deadline, places) for j in jobs),
         )
 
     @classmethod
