@@ -28,6 +28,7 @@ from app.jsonio import raw_number
 from app.gate.repair import Hint, RepairResult
 from app.gate.service import Admitted, GateOptions, Rejected, decide
 from app.models import Certificate, IdempotencyRecord
+from app.stl import check_stl
 
 CERT_FORMAT = "veriros.admission-certificate/v1"
 CERT_TYP = "veriros-cert+jwt"
@@ -124,6 +125,7 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
                 raise InvalidInput("an stl property needs its declared min_slack", field=f"{where}.min_slack")
             if t.jobs is not None:
                 raise InvalidInput("jobs is only for kind 'deadlines'", field=f"{where}.jobs")
+            check_stl(t.stl, t.signals, where)
             timing.append({"id": t.id, "kind": "stl", "stl": t.stl, "signals": dict(t.signals),
                            "min_slack": t.min_slack, "alpha": alpha})
     probabilistic: list[dict[str, Any]] = []

@@ -189,3 +189,16 @@ class CertificateListResponse(BaseModel):
 class HealthResponse(BaseModel):
     status: str
     version: str
+
+
+class Jwk(BaseModel):
+    kty: Literal["OKP"]
+    crv: Literal["Ed25519"]
+    x: str
+    kid: str
+    alg: Literal["EdDSA"]
+    use: Literal["sig"]
+
+
+class JwksResponse(BaseModel):
+    keys: list[Jwk]

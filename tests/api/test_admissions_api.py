@@ -221,3 +221,29 @@ def test_health_metrics_openapi(client: TestClient, auth: Any, cases: Any) -> No
     spec = client.get("/openapi.json").json()
     assert "/v1/admissions" in spec["paths"]
     assert "AdmissionRequest" in spec["components"]["schemas"]
+
+
+STL = {"id": "speed_limit", "kind": "stl", "stl": "always(speed <= 1.5)",
+       "signals": {"speed": "/odom:twist.twist.linear.x"}, "min_slack": 0.2}
+
+
+def test_stl_property_is_carried_with_its_margin(client: TestClient, auth: Any, cases: Any) -> None:
+    req = dict(cases["A"]["request"], properties={"timing": [{"id": "leg_deadlines"}, STL]})
+    r = post(client, "/v1/admissions", req, auth("fleet"))
+    assert r.status_code == 201, r.text
+    timing = jsonio.loads(r.content)["certificate"]["payload"]["properties"]["timing"]
+    assert timing[1] == {**STL, "min_slack": Decimal("0.2"), "alpha": Decimal("0.5")}
+
+
+@pytest.mark.parametrize("change,field", [
+    ({"stl": "always(speed <= "}, "properties.timing[0].stl"),
+    ({"stl": "always(spd <= 1)"}, "properties.timing[0].stl"),
+    ({"signals": {"speed": "odom twist"}}, "properties.timing[0].signals"),
+    ({"min_slack": None}, "properties.timing[0].min_slack"),
+])
+def test_bad_stl_property_is_422(client: TestClient, auth: Any, cases: Any, change: Any, field: str) -> None:
+    prop = {k: v for k, v in {**STL, **change}.items() if v is not None}
+    req = dict(cases["A"]["request"], properties={"timing": [prop]})
+    r = post(client, "/v1/admissions", req, auth("fleet"))
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["field"] == field

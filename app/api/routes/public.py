@@ -10,12 +10,12 @@ from starlette.responses import Response
 import app as app_pkg
 from app.api.deps import KeyStoreDep, ReadSessionDep
 from app.api.responses import JSONResponse
-from app.api.schemas import HealthResponse
+from app.api.schemas import HealthResponse, JwksResponse
 
 router = APIRouter(tags=["public"])
 
 
-@router.get("/.well-known/jwks.json")
+@router.get("/.well-known/jwks.json", response_model=JwksResponse)
 def jwks(keystore: KeyStoreDep) -> Response:
     """Every public key the CA has signed with (RFC 7517); old keys stay so old certificates verify."""
     return JSONResponse(keystore.jwks(), headers={"Cache-Control": "max-age=300"})

@@ -1,0 +1,44 @@
+"""Server-side check of `stl` timing properties: the formula parses in RTAMT's syntax over its named signals.
+
+The robot bridge evaluates the formula (clients/ros_bridge); the CA only refuses what could never be
+monitored, so a certificate never carries a formula its robot cannot check.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+
+from app.errors import InvalidInput
+
+SIGNAL_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+SIGNAL_SOURCE = re.compile(r"^/[^:\s]+:[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*|\[\d+\])*$")
+
+
+def check_stl(formula: str, signals: dict[str, str], where: str) -> None:
+    """Raise InvalidInput (naming `where`.stl or `where`.signals) unless `formula` parses over `signals`."""
+    import rtamt  # imported lazily: antlr start-up is not free
+
+    for name, source in signals.items():
+        if not SIGNAL_NAME.match(name):
+            raise InvalidInput(f"signal name {name!r} is not an identifier", field=f"{where}.signals")
+        if not SIGNAL_SOURCE.match(source):
+            raise InvalidInput(f"signal {name!r}: source {source!r} must be 'topic:field.path' "
+                               "(e.g. '/odom:twist.twist.linear.x')", field=f"{where}.signals")
+    spec = rtamt.StlDiscreteTimeSpecification()
+    for name in signals:
+        spec.declare_var(name, "float")
+    spec.spec = formula
+    rtamt_log = logging.getLogger()
+    level = rtamt_log.level
+    rtamt_log.setLevel(logging.ERROR)      # rtamt warns on the root logger about undeclared names
+    try:
+        spec.parse()
+    except KeyError as exc:
+        raise InvalidInput(f"formula uses {exc.args[0]!r}, which is not one of its signals "
+                           f"({', '.join(sorted(signals)) or 'none'})", field=f"{where}.stl") from None
+    except Exception as exc:  # noqa: BLE001 - rtamt raises plain Exceptions (RTAMTException) on syntax errors
+        text = str(exc).replace("RTAMT Exception: ", "").splitlines()[0][:300]
+        raise InvalidInput(f"formula does not parse: {text}", field=f"{where}.stl") from None
+    finally:
+        rtamt_log.setLevel(level)
