@@ -15,9 +15,11 @@ import app as app_pkg
 from app.api import errors as api_errors
 from app.api.errors import error_response
 from app.api.routes import admissions, certificates, public
+from app.api.routes import evidence, ledger, status  # ledger hook (issue 3)
 from app.certs.keys import KeyStore
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
+from app.gate import smt
 from app.metrics import Metrics
 
 log = logging.getLogger("veriros")
@@ -111,7 +113,18 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
         keystore = KeyStore(settings.data_dir)
         keystore.ensure()
         app.state.keystore = keystore
+        smt.warm_up()
         extras: list[Any] = []
+        from app.ledger.service import StatusReader  # ledger hook (issue 3): fast status reads, closed on shutdown
+
+        app.state.status_reader = StatusReader(app.state.read_engine)
+        extras.append(app.state.status_reader)
+        if run_worker:  # ledger hook (issue 3): the policy worker (a lease keeps one active per database)
+            from app.policy.worker import PolicyWorker
+
+            app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine,
+                                            poll_s=settings.worker_poll_s).start()
+            extras.append(app.state.worker)
         try:
             yield
         finally:
@@ -126,7 +139,8 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
     app.state.settings = settings
     app.state.metrics = metrics
     api_errors.install(app)
-    for r in (admissions.router, certificates.router, public.router):
+    for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
+              ledger.router):
         app.include_router(r)
     app.add_middleware(RequestMetrics, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)

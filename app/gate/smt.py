@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import queue
 import re
 import threading
 import time
@@ -299,6 +300,52 @@ def _release(ctx: z3.Context, size: int) -> None:
     threading.Thread(target=z3.Z3_del_context, args=(raw,), name="z3-free").start()
 
 
+class _FreshContexts:
+    """Never-used Z3 contexts made ahead of time on a background thread.
+
+    Each check still gets a context of its own that nothing else ever touched (threads, SPEC §3); only the
+    2-8 ms it costs Z3 to create one moves off the request path.
+    """
+
+    def __init__(self, spare: int = 2) -> None:
+        self._spare = spare
+        self._queue: queue.SimpleQueue[z3.Context] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._filling = False
+
+    def take(self) -> z3.Context:
+        try:
+            ctx = self._queue.get_nowait()
+        except queue.Empty:
+            ctx = z3.Context()
+        self.refill()
+        return ctx
+
+    def refill(self) -> None:
+        with self._lock:
+            if self._filling:
+                return
+            self._filling = True
+        threading.Thread(target=self._fill, name="z3-contexts", daemon=True).start()
+
+    def _fill(self) -> None:
+        try:
+            while self._queue.qsize() < self._spare:
+                self._queue.put(z3.Context())
+        finally:
+            with self._lock:
+                self._filling = False
+
+
+_contexts = _FreshContexts()
+
+
+def warm_up() -> None:
+    """Load Z3's solvers once (the first check in a process is ~10 ms slower) and make spare contexts."""
+    evaluate("(set-logic QF_LRA)(declare-const x Real)(assert (>= x 0.0))(check-sat)\n", timeout_ms=5000)
+    _contexts.refill()
+
+
 def evaluate(script: str, *, timeout_ms: int, want_core: bool = False) -> tuple[Answer, tuple[int, ...] | None]:
     """Run a whole SMT-LIB2 script in a fresh Z3 context; past `timeout_ms` the answer is `unknown`.
 
@@ -309,7 +356,7 @@ def evaluate(script: str, *, timeout_ms: int, want_core: bool = False) -> tuple[
     if timeout_ms < 1:
         raise ValueError("timeout_ms must be at least 1")
     deadline = time.perf_counter() + timeout_ms / 1000.0
-    ctx = z3.Context()
+    ctx = _contexts.take()
     lock = threading.Lock()
     finished = threading.Event()
 
