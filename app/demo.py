@@ -11,7 +11,7 @@ import tempfile
 import time
 from decimal import Decimal
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import httpx
 
@@ -87,10 +87,9 @@ def _wait_evaluated(fleet: httpx.Client, cert_id: str, seq: int, timeout: float 
     raise RuntimeError(f"the policy did not evaluate ledger seq {seq} within {timeout} s")
 
 
-def _post_evidence(robot: httpx.Client, cert: dict[str, Any], tuples: list[dict[str, Any]]) -> list[int]:
-    """Post tuples one request each (seq 1, 2, ...); return the ledger head seq after each."""
+def _post_evidence(robot: httpx.Client, cert: dict[str, Any], tuples: list[dict[str, Any]]) -> Iterator[int]:
+    """Post tuples one request each (seq 1, 2, ...); yield the ledger head seq after each."""
     pay = cert["payload"]
-    heads = []
     for i, t in enumerate(tuples, start=1):
         tup = {"seq": i, "t": i, "pta_hash": pay["pta"]["hash"], "config_sha256": pay["bindings"]["config_sha256"],
                "diag": {}, **t}
@@ -98,8 +97,7 @@ def _post_evidence(robot: httpx.Client, cert: dict[str, Any], tuples: list[dict[
                        headers={"Content-Type": "application/json"})
         if r.status_code != 202:
             raise RuntimeError(f"evidence tuple {i} refused: HTTP {r.status_code} {r.text[:200]}")
-        heads.append(_json(r)["ledger_head"]["seq"])
-    return heads
+        yield _json(r)["ledger_head"]["seq"]
 
 
 def case_a(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
@@ -111,7 +109,7 @@ def case_a(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[st
     ms = cert["payload"]["properties"]["schedulability"]["min_slack"]
     robot = svc.client(svc.token("robot", case["request"]["robot_id"]))
     ev = case["evidence"]
-    heads = _post_evidence(robot, cert, [{"property_id": ev["property_id"], **t} for t in ev["tuples"]])
+    heads = list(_post_evidence(robot, cert, [{"property_id": ev["property_id"], **t} for t in ev["tuples"]]))
     st = _wait_evaluated(fleet, cert["id"], heads[-1])
     ok = Decimal(str(ms)) == Decimal("2.4") and st["status"] == "valid"
     return "PASS", f"certificate {cert['id']} issued, min_slack = {ms} s, {st['status']} after " \
@@ -145,10 +143,11 @@ def case_c(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[st
     robot = svc.client(svc.token("robot", case["request"]["robot_id"]))
     ev = case["evidence"]
     tuples = [{"property_id": ev["property_id"], "counters": ev["counters_per_tuple"]}] * ev["tuples"]
-    heads = _post_evidence(robot, cert, tuples)
-    revoked_at = None
-    for i, seq in enumerate(heads, start=1):
+    revoked_at = degraded_at = None
+    for i, seq in enumerate(_post_evidence(robot, cert, tuples), start=1):
         st = _wait_evaluated(fleet, cert["id"], seq)
+        if st["status"] == "degraded" and degraded_at is None:
+            degraded_at = i
         if st["status"] == "revoked" and revoked_at is None:
             revoked_at = i
     final = _json(fleet.get(f"/v1/certificates/{cert['id']}/status"))
@@ -156,8 +155,8 @@ def case_c(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[st
     rate = Decimal(c["failures"]) / Decimal(c["trials"])
     bound = case["request"]["properties"]["probabilistic"][0]["bound"]
     k = case["request"]["policy"]["k"]
-    text = (f"observed p_fail = {rate} (bound {bound}) -> {final['status']} ({final.get('reason')}) "
-            f"at tuple {revoked_at} after k = {k} failing observations")
+    text = (f"observed p_fail = {rate} (bound {bound}): degraded at tuple {degraded_at}, "
+            f"{final['status']} ({final.get('reason')}) at tuple {revoked_at} after k = {k} failing observations")
     return "REVOKE", text, final["status"] == "revoked"
 
 
