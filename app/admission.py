@@ -300,6 +300,7 @@ def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jo
         if not 1 <= len(idempotency_key) <= 255:
             raise InvalidInput("Idempotency-Key must be 1 to 255 characters", field="Idempotency-Key")
         replay = _replay(session, idempotency_key, request_sha256)
+        session.rollback()    # end that read now: the write lock must not be held while the gate runs
         if replay is not None:
             return replay
     decision, policy = evaluate(req, max_jobs=max_jobs, opts=opts)
