@@ -228,6 +228,47 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- ledger and worker (issue 3)
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    """Run the policy worker alone (a lease in the database keeps one active; others wait)."""
+    import logging
+    import signal
+
+    from app.db import make_engine
+    from app.policy.worker import PolicyWorker
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = _settings(args)
+    engine = _open_db(args)
+    worker = PolicyWorker(engine, make_engine(settings.database_url, begin="DEFERRED"), poll_s=settings.worker_poll_s)
+
+    def _stop(_sig: int, _frame: Any) -> None:
+        worker.request_stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    worker.run_forever()
+    worker.stop()
+    return 0
+
+
+def cmd_ledger_verify(args: argparse.Namespace) -> int:
+    """Recompute the hash chain; print {"ok", "entries", "first_bad_seq"}; exit 1 naming the first bad seq."""
+    from app.db import make_engine
+    from app.ledger import repository
+
+    _open_db(args).dispose()
+    engine = make_engine(_settings(args).database_url, begin="DEFERRED")  # a read snapshot: never blocks writers
+    with engine.connect() as conn:
+        result = repository.verify(conn)
+    print(json.dumps(result.to_dict()))
+    if not result.ok:
+        print(f"veriros: ledger chain broken at seq {result.first_bad_seq}", file=sys.stderr)
+        return 1
+    return 0
+
+
 # ---------------------------------------------------------------- demo
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -284,6 +325,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("token_id")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_token_revoke)
+
+    p = sub.add_parser("worker", help="run the policy worker alone (one is active per database)")  # issue 3
+    _data_dir_arg(p)
+    p.set_defaults(func=cmd_worker)
+    led = sub.add_parser("ledger", help="the evidence ledger").add_subparsers(dest="ledger_cmd", required=True,
+                                                                            metavar="ACTION")
+    p = led.add_parser("verify", help="recompute the hash chain; non-zero exit names the first bad seq")
+    _data_dir_arg(p)
+    p.set_defaults(func=cmd_ledger_verify)
+
+    p = sub.add_parser("extract", help="derive an admission request from a Nav2 waypoint list and robot limits")
+    from app import extract as _extract  # issue 4; the module imports yaml/rosbags only when it runs
+
+    _extract.add_arguments(p)
+    _data_dir_arg(p)
+    p.set_defaults(func=_extract.cmd_extract)
 
     p = sub.add_parser("demo", help="run the paper's cases A, B, C end to end on a temporary service")
     p.add_argument("--keep", action="store_true", help="keep the temporary data directory")

@@ -1,0 +1,277 @@
+"""The policy worker: applies app/policy/rules.py to the ledger in ledger order, exactly once (SPEC §7).
+
+Each pass reads the entries after the durable cursor (a read snapshot), folds the evidence of each certificate
+into its stored policy state, and then, in ONE write transaction (BEGIN IMMEDIATE), appends the status-change
+entries, stores the new states and statuses, and advances the cursor. A crash before that commit leaves
+nothing behind and the pass is redone from the same cursor and the same states; after it, nothing is redone.
+So the statuses after any crash are those of an uninterrupted run.
+
+One worker per database: the `policy_worker` row holds a lease (holder id, expiry). A worker works only while
+it holds the lease and renews it every `lease_s / 3`; others wait and take over once it lapses (a stopped
+worker releases it at once). The write transaction re-checks holder and cursor, so even a worker that lost
+its lease while computing cannot commit a stale pass. Status rows carry a version: a manual revocation that
+lands between the read and the write makes the pass roll back and recompute.
+
+Several API processes can share one database: run the worker in one of them (`veriros serve`, the default)
+or alone (`veriros worker`), and start the others with `--no-worker`; even if several run it, the lease
+keeps exactly one active.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from decimal import Decimal
+
+from sqlalchemy.engine import Connection, Engine
+
+from app.ledger import repository as repo
+from app.ledger import service
+from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
+from app.ledger.models import StoredStatus
+from app.policy import rules
+from app.policy.rules import Observation, Transition
+
+log = logging.getLogger("veriros.worker")
+
+
+class _Retry(Exception):
+    """The pass raced with another writer (lease lost, cursor moved, status row changed): recompute it."""
+
+
+@dataclass
+class PassResult:
+    entries: int = 0
+    transitions: int = 0
+
+
+def observation(entry: LedgerEntry, *, with_time: bool) -> Observation:
+    """An evidence entry as the policy sees it (wall-clock receipt time only when staleness needs it)."""
+    b = json.loads(entry.body_text)
+    c = b.get("counters") or {}
+    rob = b.get("robustness")
+    return Observation(
+        ledger_seq=entry.seq, property_id=b["property_id"], t=Decimal(b["t"]),
+        robustness=None if rob is None else Decimal(rob), failures=int(c.get("failures", 0)),
+        trials=int(c.get("trials", 0)), config_sha256=b.get("config_sha256"),
+        recorded_at=parse_recorded_at(entry.recorded_at) if with_time else None)
+
+
+class PolicyWorker:
+    """Run `run_once` in a loop on a daemon thread (`start`/`stop`), or call it directly (tests, CLI)."""
+
+    def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
+                 lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
+                 clock: Callable[[], float] = time.time) -> None:
+        self.engine = engine
+        self.read_engine = read_engine or engine
+        self.poll_s = poll_s
+        self.lease_s = lease_s
+        self.batch = batch
+        self.timer_every_s = timer_every_s
+        self.holder = holder or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.clock = clock
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lease_until = 0.0
+        self._next_timer = 0.0
+        self._unregister: Callable[[], None] | None = None
+        self.passes = 0
+
+    # ------------------------------------------------------------------------------------------------ lifecycle
+
+    def start(self) -> "PolicyWorker":
+        self._unregister = service.on_ledger_append(self.notify)
+        self._thread = threading.Thread(target=self._loop, name="veriros-policy-worker", daemon=True)
+        self._thread.start()
+        return self
+
+    def notify(self) -> None:
+        """Wake the loop now (called in-process after each committed append)."""
+        self._wake.set()
+
+    def request_stop(self) -> None:
+        """Ask the loop to finish its pass and return (safe from a signal handler)."""
+        self._stop.set()
+        self._wake.set()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if self._unregister is not None:
+            self._unregister()
+        try:
+            with self.engine.begin() as conn:
+                repo.release_lease(conn, self.holder)
+        except Exception:  # noqa: BLE001 - shutting down; the lease lapses by itself
+            log.warning("could not release the worker lease", exc_info=True)
+        self._lease_until = 0.0
+
+    def run_forever(self) -> None:
+        """Run in the calling thread until `stop` (from a signal handler) is called."""
+        self._unregister = service.on_ledger_append(self.notify)
+        self._loop()
+
+    def _loop(self) -> None:
+        log.info("policy worker %s started", self.holder)
+        while not self._stop.is_set():
+            try:
+                res = self.run_once()
+            except Exception:  # noqa: BLE001 - keep the worker alive; the pass is redone
+                log.exception("policy worker pass failed; retrying")
+                res = PassResult()
+                self._stop.wait(0.5)
+            if res.entries == 0:
+                self._wake.wait(self.poll_s if self.has_lease() else min(1.0, self.lease_s / 3))
+                self._wake.clear()
+        log.info("policy worker %s stopped", self.holder)
+
+    # ------------------------------------------------------------------------------------------------ lease
+
+    def has_lease(self) -> bool:
+        return self.clock() < self._lease_until
+
+    def ensure_lease(self) -> bool:
+        """Take or renew the lease when a third of it has passed; True while this worker holds it."""
+        now = self.clock()
+        if now < self._lease_until - 2 * self.lease_s / 3:
+            return True
+        with self.engine.begin() as conn:
+            ok = repo.try_lease(conn, self.holder, now, now + self.lease_s,
+                                format_recorded_at(datetime.fromtimestamp(now, timezone.utc)))
+        self._lease_until = now + self.lease_s if ok else 0.0
+        return ok
+
+    # ------------------------------------------------------------------------------------------------ passes
+
+    def run_once(self) -> PassResult:
+        """One pass: lease, one batch of entries, and (when caught up) the stale-evidence timers."""
+        for _ in range(20):
+            if not self.ensure_lease():
+                return PassResult()
+            try:
+                res = self._evidence_pass()
+                if res.entries == 0 and self.clock() >= self._next_timer:
+                    res.transitions += self._timer_pass()
+                    self._next_timer = self.clock() + self.timer_every_s
+                self.passes += 1
+                return res
+            except _Retry:
+                continue
+        raise RuntimeError("policy worker pass kept racing with other writers")
+
+    def drain(self, timeout: float = 30.0) -> int:
+        """Run passes until the cursor reaches the head (tests and the CLI); returns entries applied."""
+        total = 0
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            res = self.run_once()
+            total += res.entries
+            if res.entries == 0 and self.has_lease():
+                with self.read_engine.connect() as conn:
+                    if repo.worker_cursor(conn)[0] >= repo.head(conn).seq:
+                        return total
+        raise TimeoutError("policy worker did not catch up in time")
+
+    def _evidence_pass(self) -> PassResult:
+        with self.read_engine.connect() as rc:
+            cursor, holder, _ = repo.worker_cursor(rc)
+            entries = repo.read_range(rc, cursor + 1, self.batch)
+            if not entries:
+                return PassResult()
+            cert_ids = {e.certificate_id for e in entries if e.kind == service.KIND_EVIDENCE and e.certificate_id}
+            stored = repo.load_statuses(rc, sorted(cert_ids))
+            metas = service.cert_metas(rc, cert_ids)
+            rc.rollback()
+        states: dict[str, rules.CertState] = {}
+        for cid in cert_ids:
+            s = stored.get(cid)
+            states[cid] = (rules.state_from_json(json.loads(s.state_json)) if s is not None
+                           else rules.initial_state(metas[cid].issued_at))
+        pending: dict[str, list[Transition]] = {cid: [] for cid in cert_ids}
+        for e in entries:
+            if e.kind != service.KIND_EVIDENCE or e.certificate_id is None:
+                continue
+            meta = metas[e.certificate_id]
+            obs = observation(e, with_time=meta.policy.stale_after_s is not None)
+            states[e.certificate_id], tr = rules.observe(meta.policy, states[e.certificate_id], obs)
+            if tr is not None:
+                pending[e.certificate_id].append(tr)
+        last = entries[-1].seq
+        n_tr = sum(len(v) for v in pending.values())
+        with self.engine.connect() as wc:
+            with wc.begin():
+                self._fence(wc, cursor)
+                before = repo.head(wc).seq
+                recorded_at = format_recorded_at(datetime.now(timezone.utc))
+                updates: list[tuple[StoredStatus, int, str | None]] = []
+                for cid in sorted(cert_ids):
+                    old = stored.get(cid)
+                    if old is None:
+                        old = self._insert_missing(wc, cid, metas[cid], entries[0])
+                    row, stale_at = service.apply_transitions(wc, old, metas[cid].policy, states[cid], pending[cid],
+                                                              recorded_at)
+                    updates.append((row, old.version, stale_at))
+                if not repo.update_statuses(wc, updates):
+                    raise _Retry()
+                # The worker's own entries need no policy: skip past them when nothing else arrived meanwhile.
+                repo.set_cursor(wc, repo.head(wc).seq if before == last else last)
+        return PassResult(len(entries), n_tr)
+
+    def _fence(self, wc: Connection, cursor: int) -> None:
+        """Inside the write transaction: still our lease (renewed here) and nobody moved the cursor."""
+        now = self.clock()
+        if not repo.try_lease(wc, self.holder, now, now + self.lease_s,
+                              format_recorded_at(datetime.fromtimestamp(now, timezone.utc))):
+            self._lease_until = 0.0
+            raise _Retry()
+        self._lease_until = now + self.lease_s
+        if repo.worker_cursor(wc)[0] != cursor:
+            raise _Retry()
+
+    def _insert_missing(self, wc: Connection, cid: str, meta: service.CertMeta, at: LedgerEntry) -> StoredStatus:
+        """A certificate without a status row (issued before the ledger existed): start it as valid."""
+        s = StoredStatus(cid, rules.VALID, None, None, at.recorded_at, at.seq,
+                         service.state_text(rules.initial_state(meta.issued_at)), 0)
+        repo.insert_status(wc, s, None)
+        return s
+
+    def _timer_pass(self) -> int:
+        now = datetime.now(timezone.utc)
+        with self.read_engine.connect() as rc:
+            due = repo.due_stale(rc, format_recorded_at(now), 500)
+            if not due:
+                return 0
+            cursor = repo.worker_cursor(rc)[0]
+            metas = service.cert_metas(rc, {d.certificate_id for d in due})
+            rc.rollback()
+        n = 0
+        with self.engine.connect() as wc:
+            with wc.begin():
+                self._fence(wc, cursor)
+                if repo.head(wc).seq != cursor:
+                    return 0  # unapplied evidence arrived: apply it first, it may refresh these certificates
+                recorded_at = format_recorded_at(now)
+                updates = []
+                for old in due:
+                    meta = metas[old.certificate_id]
+                    state = rules.state_from_json(json.loads(old.state_json))
+                    state, tr = rules.check_stale(meta.policy, state, now)
+                    row, stale_at = service.apply_transitions(wc, old, meta.policy, state, [tr] if tr else [],
+                                                              recorded_at)
+                    updates.append((row, old.version, stale_at))
+                    n += tr is not None
+                if not repo.update_statuses(wc, updates):
+                    raise _Retry()
+        return n
