@@ -28,6 +28,7 @@ from app.jsonio import raw_number
 from app.gate.repair import Hint, RepairResult
 from app.gate.service import Admitted, GateOptions, Rejected, decide
 from app.models import Certificate, IdempotencyRecord
+from app.policy.rules import MIN_GAMMA
 from app.stl import check_stl
 
 CERT_FORMAT = "veriros.admission-certificate/v1"
@@ -73,6 +74,11 @@ def _fraction_field(value: Decimal | None, field: str, *, low_open: bool = True,
         raise InvalidInput(f"{field} must be in {lo}, {hi} (got {value})", field=field)
 
 
+def _min_gamma(value: Decimal | None, field: str) -> None:
+    if value is not None and value < MIN_GAMMA:
+        raise InvalidInput(f"{field} must be at least {MIN_GAMMA} (got {value})", field=field)
+
+
 def resolve_policy(p: PolicyIn) -> dict[str, Any]:
     """Merge the request's policy field by field over the defaults (SPEC §8)."""
     merged = dict(DEFAULT_POLICY)
@@ -80,6 +86,7 @@ def resolve_policy(p: PolicyIn) -> dict[str, Any]:
         merged[k] = v
     _fraction_field(merged["alpha"], "policy.alpha", high_open=False)
     _fraction_field(merged["gamma"], "policy.gamma")
+    _min_gamma(merged["gamma"], "policy.gamma")
     if merged["delta_rev_s"] <= 0:
         raise InvalidInput("policy.delta_rev_s must be > 0", field="policy.delta_rev_s")
     if merged["stale_after_s"] is not None and merged["stale_after_s"] <= 0:
@@ -136,6 +143,7 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
         seen.add(q.id)
         _fraction_field(q.bound, f"{where}.bound")
         _fraction_field(q.gamma, f"{where}.gamma")
+        _min_gamma(q.gamma, f"{where}.gamma")
         probabilistic.append({"id": q.id, "bound": q.bound,
                               "gamma": q.gamma if q.gamma is not None else policy["gamma"],
                               "min_trials": q.min_trials if q.min_trials is not None else policy["min_trials"]})

@@ -43,7 +43,7 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            if takes_body:
+            if takes_body and await req.body():
                 # Parse here, so a bad body is our own 4xx (FastAPI would turn any parse error into a bare 400).
                 try:
                     await req.json()

@@ -247,3 +247,14 @@ def test_bad_stl_property_is_422(client: TestClient, auth: Any, cases: Any, chan
     r = post(client, "/v1/admissions", req, auth("fleet"))
     assert r.status_code == 422, r.text
     assert r.json()["error"]["field"] == field
+
+
+def test_tiny_gamma_is_refused_before_the_gate(client: TestClient, auth: Any, cases: Any) -> None:
+    req = dict(cases["C"]["request"], policy={"gamma": 1e-15})
+    r = post(client, "/v1/admissions", req, auth("fleet"))
+    assert r.status_code == 422 and r.json()["error"]["field"] == "policy.gamma"
+
+
+def test_empty_body_is_422_not_415(client: TestClient, auth: Any) -> None:
+    r = client.post("/v1/admissions", headers=auth("fleet"))
+    assert r.status_code == 422, r.text
