@@ -1,0 +1,162 @@
+"""The bridge end to end (SPEC §10: >= 1 000 messages/s of mixed topics on one core, spooling on).
+
+A real `veriros serve` runs on CPU 1; the bridge runs in this process, pinned to CPU 0 (its producer and
+sender threads share that one core). The recording (.mcap) mixes, per second: 550 /odom (nav_msgs/Odometry,
+an `stl` speed property), 400 /perception/ok (std_msgs/Bool, a probabilistic property), 50 /scan
+(sensor_msgs/LaserScan, not mapped: skipped unread) and the legs' /veriros/leg_done. The spool is on, with
+`synchronous=FULL` (every commit fsynced). Three runs, each on a fresh certificate and spool:
+
+* baseline: reading and deserializing the same messages with rosbags alone (the floor any replay pays);
+* unpaced: the bridge as fast as it goes, from the first message to the last 202;
+* paced: the recording replayed at its recorded rate (1 000 messages/s); delay from the moment a message is
+  handled to the 202 that acknowledges its tuple (p50 / p99 / max), and the bridge's CPU use of its core.
+
+Usage: python -m bench bench_bridge   (or python bench/bench_bridge.py [--quick])
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from clients.ros_bridge import runner
+from clients.ros_bridge.adapters import BagSource, source_id
+from clients.ros_bridge.client import CAClient
+from clients.ros_bridge.engine import CertificateView, EvidenceEngine
+from clients.ros_bridge.spool import Spool
+from clients.ros_bridge.synth import BagWriter
+from tests.e2e.conftest import Server
+
+QUICK = "--quick" in sys.argv
+SECONDS = 8 if QUICK else 30
+S = 1_000_000_000
+T0 = 1_700_000_000 * S
+CONFIG = "b" * 64
+
+
+def pin(pid: int, cpu: int) -> bool:
+    """Pin every thread of `pid` to one CPU (taskset -a), or this process's future threads (pid 0)."""
+    if os.cpu_count() is None or (os.cpu_count() or 1) < 2:
+        return False
+    if pid == 0:
+        os.sched_setaffinity(0, {cpu})
+        return True
+    if shutil.which("taskset"):
+        return subprocess.run(["taskset", "-a", "-cp", str(cpu), str(pid)], capture_output=True,
+                              check=False).returncode == 0
+    os.sched_setaffinity(pid, {cpu})
+    return True
+
+
+def write_bag(path: Path, seconds: int) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    with BagWriter(path, storage="mcap") as w:
+        w.write("/veriros/mission_start", "std_msgs/msg/Empty", T0)
+        counts["/veriros/mission_start"] = 1
+        events: list[tuple[int, str, str, dict[str, Any]]] = []
+        for sec in range(seconds):
+            base = T0 + sec * S
+            events += [(base + i * S // 550 + 1, "/odom", "nav_msgs/msg/Odometry",
+                        {"twist.twist.linear.x": 0.5 + 0.5 * ((i % 11) / 10)}) for i in range(550)]
+            events += [(base + i * S // 400 + 2, "/perception/ok", "std_msgs/msg/Bool", {"data": i % 100 != 7})
+                       for i in range(400)]
+            events += [(base + i * S // 50 + 3, "/scan", "sensor_msgs/msg/LaserScan", {}) for i in range(50)]
+        for k, frac in enumerate((0.3, 0.6, 0.9)):
+            events.append((T0 + int(seconds * frac * S), "/veriros/leg_done", "std_msgs/msg/String",
+                           {"data": f"leg-{k + 1}"}))
+        for ts, topic, typ, fields in sorted(events, key=lambda e: e[0]):
+            w.write(topic, typ, ts, fields)
+            counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+def mission(seconds: int) -> dict[str, Any]:
+    return {"robot_id": "amr-bench", "mission_id": "bench-bridge",
+            "jobs": [{"id": f"leg-{k}", "release": 0, "wcet": 1, "deadline": seconds + 10} for k in (1, 2, 3)],
+            "properties": {"timing": [{"id": "leg_deadlines"},
+                                      {"id": "speed_limit", "kind": "stl", "stl": "always[0:0.1](speed <= 1.5)",
+                                       "signals": {"speed": "/odom:twist.twist.linear.x"}, "min_slack": 0.2}],
+                           "probabilistic": [{"id": "perception_fail", "bound": 0.05}]},
+            "bindings": {"config_sha256": CONFIG}, "policy": {"k": 1000, "delta_rev_s": 100000}}
+
+
+def baseline(bag: Path, topics: set[str]) -> tuple[int, float]:
+    with BagSource(bag) as src:
+        t0 = time.perf_counter()
+        n = sum(1 for _ in src.messages(topics))
+        return n, time.perf_counter() - t0
+
+
+def bridge_run(srv: Server, fleet: str, robot: str, bag: Path, spool_dir: Path, rate: float) -> dict[str, Any]:
+    with srv.client(fleet) as c:
+        r = c.post("/v1/admissions", json=mission(SECONDS))
+        assert r.status_code == 201, r.text
+        cert_id = r.json()["certificate"]["id"]
+    client = CAClient(srv.url, robot)
+    with Spool(spool_dir, cert_id) as spool, BagSource(bag) as src:
+        cert: CertificateView = runner.load_certificate(client, spool, cert_id, backoff=runner.Backoff(),
+                                                        give_up_after=30)
+        engine = EvidenceEngine(cert, config_sha256=CONFIG, stl_period="0.002", await_mission_start=True,
+                                origin_ns=src.start_time)
+        cursor = spool.source(source_id(src.identity, {"rate": rate}), src.description)
+        cpu0, t0 = time.process_time(), time.perf_counter()
+        res = runner.run(spool, client, engine, cursor, lambda stop: src.messages(engine.topics, rate=rate,
+                                                                                  should_stop=stop),
+                         batch_size=500, record_delays=True)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    client.close()
+    assert res.exit_code == 0 and res.left == 0, res.summary()
+    d = sorted(res.delays_ms)
+    return {"messages": res.stats["messages"], "tuples": res.acknowledged, "wall_s": round(wall, 3),
+            "messages_per_s": round(res.stats["messages"] / wall), "tuples_per_s": round(res.acknowledged / wall),
+            "cpu_share_of_one_core": round(cpu / wall, 3),
+            "delay_ms": {"p50": round(d[len(d) // 2], 1), "p99": round(d[len(d) * 99 // 100], 1),
+                         "max": round(d[-1], 1)},
+            "stl_engine": res.stats["stl"]["speed_limit"]["engine"]}
+
+
+def main() -> None:
+    work = Path(tempfile.mkdtemp(prefix="veriros-bench-bridge-"))
+    try:
+        bag = work / "mixed"
+        counts = write_bag(bag, SECONDS)
+        total = sum(counts.values())
+        srv = Server(work / "ca").start()
+        try:
+            pinned = pin(srv.proc.pid if srv.proc else 0, 1) and pin(0, 0)
+            fleet, robot = srv.token("fleet"), srv.token("robot", "amr-bench")
+            mapped = {"/odom", "/perception/ok", "/veriros/leg_done", "/veriros/mission_start"}
+            n_base, t_base = baseline(bag, mapped)
+            fast = bridge_run(srv, fleet, robot, bag, work / "spool-fast", rate=0.0)
+            paced = bridge_run(srv, fleet, robot, bag, work / "spool-paced", rate=1.0)
+        finally:
+            srv.stop()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"recording: {SECONDS} s, {total} messages ({', '.join(f'{t} {n}' for t, n in sorted(counts.items()))}); "
+          f"bridge pinned to one core: {pinned}")
+    print(f"baseline  rosbags read + deserialize only: {round(n_base / t_base)} messages/s")
+    print(f"unpaced   bridge (engine + spool FULL + HTTP): {fast['messages_per_s']} messages/s, "
+          f"{fast['tuples_per_s']} tuples/s, wall {fast['wall_s']} s "
+          f"({fast['messages_per_s'] / (n_base / t_base):.2f} of the read-only baseline)")
+    print(f"paced     1 000 messages/s as recorded: kept up in {paced['wall_s']} s for {SECONDS} s of recording; "
+          f"message -> 202 delay p50 {paced['delay_ms']['p50']} ms, p99 {paced['delay_ms']['p99']} ms, "
+          f"max {paced['delay_ms']['max']} ms; bridge CPU {paced['cpu_share_of_one_core'] * 100:.0f}% of one core")
+    met = fast["messages_per_s"] >= 1000 and paced["wall_s"] <= SECONDS + 2
+    print(f"target (>= 1 000 messages/s, one core, spooling on): {'met' if met else 'NOT met'}")
+    print(json.dumps({"bench": "bridge", "seconds": SECONDS, "messages": total, "pinned": pinned,
+                      "baseline_messages_per_s": round(n_base / t_base), "unpaced": fast, "paced": paced,
+                      "target_met": met}))
+
+
+if __name__ == "__main__":
+    main()
