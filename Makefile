@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench soak clean
+.PHONY: demo test lint bench soak clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,6 +17,15 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Fault and load runs against a real `veriros serve` (tests/soak, not part of `make test`). Bounded: the load
+# test runs VERIROS_SOAK_SECONDS (default 60), each fault run VERIROS_SOAK_KILLS SIGKILLs (default 3).
+soak: $(STAMP)
+	VERIROS_SOAK=1 $(BIN)/python -m pytest -q -s tests/soak
+
+lint: $(STAMP)
+	$(BIN)/ruff check app clients migrations bench tests
+	$(BIN)/mypy app
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -24,9 +24,9 @@ from app.certs.keys import KeyStore
 from app.errors import InvalidInput, NotFound
 from app.gate import pdc
 from app.gate.model import Job, JobSet
-from app.jsonio import raw_number
 from app.gate.repair import Hint, RepairResult
 from app.gate.service import Admitted, GateOptions, Rejected, decide
+from app.jsonio import raw_number
 from app.models import Certificate, IdempotencyRecord
 from app.policy.rules import MIN_GAMMA
 from app.stl import check_stl
@@ -369,8 +369,8 @@ def list_certificates(session: Session, *, robot_id: str | None, mission_id: str
         last = session.get(Certificate, cursor)
         if last is None:
             raise InvalidInput("unknown cursor", field="cursor")
-        q = q.where((Certificate.issued_at > last.issued_at)  # type: ignore[operator]
-                    | ((Certificate.issued_at == last.issued_at) & (Certificate.id > last.id)))  # type: ignore[operator]
+        q = q.where((Certificate.issued_at > last.issued_at)
+                    | ((Certificate.issued_at == last.issued_at) & (Certificate.id > last.id)))
     out: list[tuple[Certificate, str]] = []
     now = utcnow()
     for row in session.exec(q):

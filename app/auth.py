@@ -76,7 +76,8 @@ def require(principal: Principal, *roles: str) -> None:
 
 
 def list_tokens(session: Session) -> list[ApiToken]:
-    return list(session.exec(select(ApiToken).order_by(ApiToken.created_at)))
+    q = select(ApiToken).order_by(ApiToken.created_at)  # type: ignore[arg-type]
+    return list(session.exec(q))
 
 
 def revoke_token(session: Session, token_id: str) -> ApiToken:

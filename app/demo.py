@@ -9,9 +9,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from decimal import Decimal
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import httpx
 
@@ -167,8 +168,10 @@ def run_demo(keep: bool = False) -> int:
     svc = _Service(tmp)
     try:
         fleet = svc.client(svc.token("fleet"))
-        for name, fn in (("A", lambda: case_a(svc, fleet, cases["A"])), ("B", lambda: case_b(fleet, cases["B"])),
-                         ("C", lambda: case_c(svc, fleet, cases["C"]))):
+        runs: list[tuple[str, Callable[[], tuple[str, str, bool]]]] = [
+            ("A", lambda: case_a(svc, fleet, cases["A"])), ("B", lambda: case_b(fleet, cases["B"])),
+            ("C", lambda: case_c(svc, fleet, cases["C"]))]
+        for name, fn in runs:
             try:
                 outcome, metric, ok = fn()
             except (RuntimeError, httpx.HTTPError, KeyError) as exc:

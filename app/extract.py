@@ -502,7 +502,7 @@ def load_bag_route(path: Path, *, goal_index: int = 0, pose_topic: str = "/amcl_
         start = None
         pose_conns = [c for c in reader.connections if c.topic == pose_topic]
         if pose_conns:
-            for c, pts, praw in reader.messages(connections=pose_conns, stop=ts + 1):
+            for c, _pts, praw in reader.messages(connections=pose_conns, stop=ts + 1):
                 m = reader.deserialize(praw, c.msgtype)
                 inner: Any = getattr(m, "pose", None)
                 inner = getattr(inner, "pose", inner)  # PoseWithCovarianceStamped.pose.pose or PoseStamped.pose

@@ -14,8 +14,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import app as app_pkg
 from app.api import errors as api_errors
 from app.api.errors import error_response
-from app.api.routes import admissions, certificates, public
-from app.api.routes import evidence, ledger, status  # ledger hook (issue 3)
+from app.api.routes import admissions, certificates, evidence, ledger, public, status  # ledger hook (issue 3)
 from app.certs.keys import KeyStore
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade

@@ -103,7 +103,7 @@ def to_scaled(d: Decimal, places: int) -> int:
         if rem:
             raise ValueError(f"{d} needs more than {places} decimal places")
         v = q
-    return -v if sign else v
+    return int(-v if sign else v)
 
 
 def from_scaled(v: int, places: int) -> Decimal:

@@ -44,7 +44,7 @@ def _status_for(exc: errors.VerirosError) -> int:
         return 415
     for cls in type(exc).__mro__:
         if cls in STATUS:
-            return STATUS[cls]  # type: ignore[index]
+            return STATUS[cls]
     return 400
 
 

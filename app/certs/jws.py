@@ -18,7 +18,7 @@ from decimal import Decimal
 from typing import Any, Protocol
 
 import jwt
-import simplejson  # type: ignore[import-untyped]
+import simplejson
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from jwt.algorithms import OKPAlgorithm
 from jwt.api_jws import PyJWS

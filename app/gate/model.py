@@ -76,7 +76,8 @@ class JobSet:
 
     @property
     def scale(self) -> int:
-        return 10**self.places
+        scale: int = 10**self.places
+        return scale
 
     def to_int(self, d: Decimal) -> int:
         """A Decimal with at most `places` decimals in this set's scaled-integer units."""

@@ -31,7 +31,12 @@ from app.certs.jws import SigningKeySource
 from app.errors import Conflict, Forbidden, InternalError, InvalidInput, NotFound, StorageUnavailable
 from app.ledger import repository as repo
 from app.ledger.hashing import (
-    CanonicalError, VerifyResult, canonical_body, diag_value, format_recorded_at, ledger_value,
+    CanonicalError,
+    VerifyResult,
+    canonical_body,
+    diag_value,
+    format_recorded_at,
+    ledger_value,
 )
 from app.ledger.models import IngestResult, LedgerHead, StatusView, StoredStatus, utc
 from app.policy import rules

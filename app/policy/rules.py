@@ -43,7 +43,8 @@ from statistics import NormalDist
 from typing import Any, Iterable, Mapping, Sequence
 
 from app.errors import InvalidInput
-from app.numbers import NumberError, canonical_text as _canonical_text, to_decimal
+from app.numbers import NumberError, to_decimal
+from app.numbers import canonical_text as _canonical_text
 
 VALID = "valid"
 DEGRADED = "degraded"

@@ -22,8 +22,17 @@ from app.db import make_engine, upgrade
 from app.errors import Conflict, InvalidInput
 from app.ledger import hashing, repository, service
 from app.ledger.hashing import (
-    GENESIS_HASH, CanonicalError, LedgerEntry, canonical_body, diag_value, entry_bytes, format_recorded_at,
-    ledger_value, parse_recorded_at, seal, verify_entries,
+    GENESIS_HASH,
+    CanonicalError,
+    LedgerEntry,
+    canonical_body,
+    diag_value,
+    entry_bytes,
+    format_recorded_at,
+    ledger_value,
+    parse_recorded_at,
+    seal,
+    verify_entries,
 )
 from app.policy.rules import CertificatePolicy
 

@@ -17,10 +17,31 @@ from hypothesis import strategies as st
 from app.errors import InvalidInput
 from app.policy import rules
 from app.policy.rules import (
-    DEGRADED, REVOKED, VALID, CertificatePolicy, CertState, Observation, Outcome, PolicyError,
-    check_stale, default_min_trials, effective_status, fold, initial_state, observe, probabilistic_outcome,
-    probabilistic_rule, resolve_policy, revoke, state_from_json, state_to_json, timing_outcome, timing_rule,
-    wilson_interval, wilson_z, wilson_z2,
+    DEGRADED,
+    REVOKED,
+    VALID,
+    CertificatePolicy,
+    CertState,
+    Observation,
+    Outcome,
+    PolicyError,
+    check_stale,
+    default_min_trials,
+    effective_status,
+    fold,
+    initial_state,
+    observe,
+    probabilistic_outcome,
+    probabilistic_rule,
+    resolve_policy,
+    revoke,
+    state_from_json,
+    state_to_json,
+    timing_outcome,
+    timing_rule,
+    wilson_interval,
+    wilson_z,
+    wilson_z2,
 )
 
 D = Decimal

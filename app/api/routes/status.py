@@ -12,9 +12,14 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from app import jsonio
-
 from app.api.deps import (
-    DecimalRoute, KeyStoreDep, PrincipalDep, ReadSessionDep, SessionDep, SettingsDep, UnsupportedMediaType,
+    DecimalRoute,
+    KeyStoreDep,
+    PrincipalDep,
+    ReadSessionDep,
+    SessionDep,
+    SettingsDep,
+    UnsupportedMediaType,
 )
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, gate_options
