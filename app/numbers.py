@@ -14,6 +14,9 @@ EXACT = Context(prec=100000)
 
 MAX_SIGNIFICANT_DIGITS = 18
 MAX_MAGNITUDE = Decimal(10) ** 12
+# Not in SPEC §1: without a bound a value like 1e-5000 (one significant digit) makes every scaled integer of
+# its job set thousands of digits long (memory and time grow with it). 40 places is far below any clock.
+MAX_DECIMAL_PLACES = 40
 
 
 class NumberError(ValueError):
@@ -48,6 +51,8 @@ def to_decimal(value: Any) -> Decimal:
     digits = d.normalize(EXACT).as_tuple().digits if d != 0 else (0,)
     if len(digits) > MAX_SIGNIFICANT_DIGITS:
         raise NumberError(f"has more than {MAX_SIGNIFICANT_DIGITS} significant digits")
+    if decimals_of(d) > MAX_DECIMAL_PLACES:
+        raise NumberError(f"has more than {MAX_DECIMAL_PLACES} decimal places")
     return d
 
 

@@ -43,6 +43,12 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
+            if takes_body and not req.headers.get("authorization"):
+                # Every body-taking route needs a token: an anonymous caller gets 401, not parser feedback,
+                # and the CA does not parse a body nobody may send.
+                from app.api.errors import domain_error_response
+
+                return domain_error_response(Unauthenticated("missing bearer token"))
             if takes_body and await req.body():
                 # Parse here, so a bad body is our own 4xx (FastAPI would turn any parse error into a bare 400).
                 try:

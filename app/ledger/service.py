@@ -29,6 +29,7 @@ from app import jsonio
 from app.certs import jws
 from app.certs.jws import SigningKeySource
 from app.errors import Conflict, Forbidden, InternalError, InvalidInput, NotFound, StorageUnavailable
+from app.jsonio import MAX_DEPTH, depth_ok
 from app.ledger import repository as repo
 from app.ledger.hashing import (
     CanonicalError,
@@ -306,6 +307,8 @@ def prepare_tuple(meta: CertMeta, tup: Any, where: str) -> PreparedTuple:
         diag = tup["diag"]
         if type(diag) is not dict:
             raise _bad(where, "diag", "must be an object")
+        if not depth_ok(diag):
+            raise _bad(where, "diag", f"nests deeper than {MAX_DEPTH} levels")
         try:
             parts.append('"diag":' + (canonical_body(diag_value(diag)) if diag else "{}"))
         except CanonicalError as exc:

@@ -266,6 +266,12 @@ class CertificatePolicy:
 
 
 def _dec(v: Any, name: str) -> Decimal:
+    """A number of a certificate payload. The payload is the CA's own, so derived values (a min_slack of more
+    than 18 digits, say) are taken exactly as signed; only the SPEC §1 input limits are not re-applied."""
+    if isinstance(v, Decimal) and v.is_finite():
+        return v
+    if isinstance(v, int) and not isinstance(v, bool):
+        return Decimal(v)
     try:
         return to_decimal(v)
     except NumberError as exc:

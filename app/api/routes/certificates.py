@@ -10,7 +10,7 @@ from starlette.responses import PlainTextResponse, Response
 from app import admission
 from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep
 from app.api.responses import JSONResponse
-from app.api.routes.common import ERRORS
+from app.api.routes.common import ERRORS, NOT_FOUND
 from app.api.schemas import CertificateListResponse, CertificateOut
 from app.auth import require
 from app.errors import Forbidden
@@ -35,7 +35,7 @@ def list_certificates(session: ReadSessionDep, principal: PrincipalDep,
                          "next_cursor": next_cursor})
 
 
-@router.get("/v1/certificates/{cert_id}", response_model=CertificateOut, responses={404: ERRORS[422], **ERRORS})
+@router.get("/v1/certificates/{cert_id}", response_model=CertificateOut, responses={**NOT_FOUND, **ERRORS})
 def get_certificate(cert_id: str, session: ReadSessionDep, principal: PrincipalDep) -> Response:
     """One certificate with its current status (fleet, auditor, or the robot it names)."""
     row = admission.get_certificate(session, cert_id)
@@ -47,8 +47,10 @@ def get_certificate(cert_id: str, session: ReadSessionDep, principal: PrincipalD
     return JSONResponse(admission.certificate_json(row, admission.certificate_status(session, row)))
 
 
-@router.get("/v1/certificates/{cert_id}/smt", response_class=PlainTextResponse,
-            responses={200: {"content": {"text/plain": {}}}, 404: ERRORS[422], **ERRORS})
+@router.get("/v1/certificates/{cert_id}/smt", response_model=None,
+            responses={200: {"description": "the SMT-LIB2 script",
+                             "content": {"text/plain": {"schema": {"type": "string"}}}},
+                       **NOT_FOUND, **ERRORS})
 def get_smt(cert_id: str, session: ReadSessionDep, principal: PrincipalDep) -> Response:
     """The exact SMT-LIB2 script Z3 answered for this certificate; its SHA-256 is in the provenance."""
     require(principal, "fleet", "auditor")

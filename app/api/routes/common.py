@@ -18,6 +18,9 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "description": "no such resource"}}
+
+
 def gate_options(settings: Settings) -> GateOptions:
     return GateOptions(timeout_ms=settings.smt_timeout_ms, seed=settings.smt_seed, max_hints=settings.max_hints,
                        repair_iterations=settings.repair_iterations)

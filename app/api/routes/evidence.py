@@ -11,7 +11,7 @@ from starlette.responses import Response, StreamingResponse
 
 from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep, bearer
 from app.api.responses import JSONResponse
-from app.api.routes.common import ERRORS
+from app.api.routes.common import ERRORS, NOT_FOUND
 from app.api.schemas import ErrorResponse
 from app.auth import require
 from app.ledger import service
@@ -73,7 +73,7 @@ async def post_evidence(cert_id: str, body: Annotated[Any, Body(include_in_schem
 
 
 @router.get("/v1/certificates/{cert_id}/evidence", response_class=StreamingResponse,
-            responses={200: {"content": {"application/x-ndjson": {}}}, 404: ERRORS[422], **ERRORS})
+            responses={200: {"content": {"application/x-ndjson": {}}}, **NOT_FOUND, **ERRORS})
 def get_evidence(cert_id: str, request: Request, read_session: ReadSessionDep, principal: PrincipalDep) -> Response:
     """The certificate's evidence in ledger order, one JSON line per tuple (+ ledger_seq, received_at)."""
     require(principal, "fleet", "auditor")
