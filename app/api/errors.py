@@ -83,7 +83,8 @@ def domain_error_response(exc: errors.VerirosError) -> Response:
     message = exc.message
     if exc.field and exc.field not in message:
         message = f"{exc.field}: {message}"
-    return error_response(status, exc.code, message, field=exc.field, error_id=error_id)
+    headers = {"Retry-After": "5"} if status == 503 else None
+    return error_response(status, exc.code, message, field=exc.field, error_id=error_id, headers=headers)
 
 
 def install(app: FastAPI) -> None:

@@ -1,0 +1,1 @@
+"""Reliability and security tests (issue 5): hostile input, auth matrix, secrets, storage faults, schemathesis."""
