@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -17,59 +14,9 @@ from typing import Any
 import httpx
 
 from app import jsonio
+from app.localserver import LocalServer
 
 CASES = Path(__file__).resolve().parent / "paper_cases.json"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-class _Service:
-    def __init__(self, data_dir: Path) -> None:
-        self.data_dir = data_dir
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.exe = str(Path(sys.executable).with_name("veriros"))
-        self.log = open(data_dir / "serve.log", "ab")
-        self.proc = subprocess.Popen([self.exe, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                      "--data-dir", str(data_dir)], stdout=self.log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"veriros serve exited: {(data_dir / 'serve.log').read_text()[-2000:]}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1, trust_env=False).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError("veriros serve did not come up within 30 s")
-
-    def token(self, role: str, robot_id: str | None = None) -> str:
-        cmd = [self.exe, "token", "create", "--role", role, "--data-dir", str(self.data_dir)]
-        if robot_id:
-            cmd += ["--robot-id", robot_id]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        return out.stdout.strip().splitlines()[-1]
-
-    def client(self, token: str) -> httpx.Client:
-        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=60,
-                            trust_env=False)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.log.close()
 
 
 def _json(resp: httpx.Response) -> dict[str, Any]:
@@ -101,7 +48,7 @@ def _post_evidence(robot: httpx.Client, cert: dict[str, Any], tuples: list[dict[
         yield _json(r)["ledger_head"]["seq"]
 
 
-def case_a(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
+def case_a(svc: LocalServer, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
     r = fleet.post("/v1/admissions", content=json.dumps(case["request"]), headers={"Content-Type": "application/json"})
     body = _json(r)
     if r.status_code != 201:
@@ -136,7 +83,7 @@ def case_b(fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
     return "UNSAT", text, ok
 
 
-def case_c(svc: _Service, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
+def case_c(svc: LocalServer, fleet: httpx.Client, case: dict[str, Any]) -> tuple[str, str, bool]:
     r = fleet.post("/v1/admissions", content=json.dumps(case["request"]), headers={"Content-Type": "application/json"})
     if r.status_code != 201:
         return "ERROR", f"HTTP {r.status_code}", False
@@ -165,7 +112,12 @@ def run_demo(keep: bool = False) -> int:
     cases = json.loads(CASES.read_text())["cases"]
     tmp = Path(tempfile.mkdtemp(prefix="veriros-demo-"))
     rows: list[tuple[str, int, str, str, bool]] = []
-    svc = _Service(tmp)
+    try:
+        svc = LocalServer(tmp).start()
+    except RuntimeError as exc:
+        print(f"veriros demo: {exc}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        return 1
     try:
         fleet = svc.client(svc.token("fleet"))
         runs: list[tuple[str, Callable[[], tuple[str, str, bool]]]] = [

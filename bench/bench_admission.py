@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from app import jsonio
+from app.localserver import LocalServer as Server
 from bench.jobsets import feasible_jobs
-from tests.e2e.conftest import Server
 
 
 def admit(client, jobs) -> tuple[float, dict]:  # type: ignore[no-untyped-def]

@@ -1,0 +1,84 @@
+"""A local `veriros serve` process, for `veriros demo`, the end-to-end tests and the benchmarks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+VERIROS = str(Path(sys.executable).with_name("veriros"))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class LocalServer:
+    """One `veriros serve` process on 127.0.0.1 and a free port (the demo, the end-to-end tests, benchmarks)."""
+
+    def __init__(self, data_dir: Path, env: dict[str, str] | None = None) -> None:
+        self.data_dir = data_dir
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.env = {**os.environ, **(env or {})}
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.log_path = data_dir / "serve.log"
+
+    def start(self, *extra: str) -> "LocalServer":
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([VERIROS, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                                      "--data-dir", str(self.data_dir), *extra],
+                                     stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        log.close()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"veriros serve exited: {self.log_path.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1, trust_env=False).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        self.stop()
+        raise RuntimeError("veriros serve did not answer /healthz within 30 s")
+
+    def cli(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([VERIROS, *args], capture_output=True, text=True, timeout=timeout, env=self.env)
+
+    def token(self, role: str, robot_id: str | None = None) -> str:
+        args = ["token", "create", "--role", role, "--data-dir", str(self.data_dir)]
+        if robot_id:
+            args += ["--robot-id", robot_id]
+        out = self.cli(*args)
+        if out.returncode != 0:
+            raise RuntimeError(f"token create failed: {out.stderr}")
+        return out.stdout.strip().splitlines()[-1]
+
+    def client(self, token: str | None = None) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=60, trust_env=False)
+
+    def kill(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
