@@ -319,18 +319,7 @@ def _margins(r: Ints, c: Ints, d: Ints, pj: Ints, ps: Ints, pe: Ints) -> list[in
                 applied += v
                 job = pj[pi]
             if v:
-                i = qd[job] + size
-                S[i] += v
-                M[i] += v
-                i >>= 1
-                while i:
-                    lc = i + i
-                    sl = S[lc]
-                    S[i] = sl + S[lc + 1]
-                    m2 = sl + M[lc + 1]
-                    ml = M[lc]
-                    M[i] = ml if ml < m2 else m2  # noqa: FURB136 - hot loop, faster than min()
-                    i >>= 1
+                _tree_add(S, M, size, qd[job], v)
             if e0 > x:
                 break
         total = S[1]
