@@ -274,7 +274,7 @@ def cmd_ledger_verify(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.demo import run_demo
 
-    return run_demo(keep=args.keep)
+    return run_demo(keep=args.keep, data_dir=Path(args.data_dir) if args.data_dir else None)
 
 
 # ---------------------------------------------------------------- parser
@@ -344,6 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the paper's cases A, B, C end to end on a temporary service")
     p.add_argument("--keep", action="store_true", help="keep the temporary data directory")
+    p.add_argument("--data-dir", default=None,
+                   help="run on this (new or empty) data directory and keep it, instead of a temporary one")
     p.set_defaults(func=cmd_demo)
     return ap
 

@@ -108,15 +108,19 @@ def case_c(svc: LocalServer, fleet: httpx.Client, case: dict[str, Any]) -> tuple
     return "REVOKE", text, final["status"] == "revoked"
 
 
-def run_demo(keep: bool = False) -> int:
+def run_demo(keep: bool = False, data_dir: Path | None = None) -> int:
     cases = json.loads(CASES.read_text())["cases"]
-    tmp = Path(tempfile.mkdtemp(prefix="veriros-demo-"))
+    if data_dir is not None:
+        keep = True
+        data_dir.mkdir(parents=True, exist_ok=True)
+    tmp = data_dir or Path(tempfile.mkdtemp(prefix="veriros-demo-"))
     rows: list[tuple[str, int, str, str, bool]] = []
     try:
         svc = LocalServer(tmp).start()
     except RuntimeError as exc:
         print(f"veriros demo: {exc}")
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
         return 1
     try:
         fleet = svc.client(svc.token("fleet"))
