@@ -34,7 +34,8 @@ def _data_dir_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--server", default=os.environ.get("VERIROS_SERVER", DEFAULT_SERVER), help="CA base URL")
+    p.add_argument("--server", default=os.environ.get("VERIROS_SERVER", DEFAULT_SERVER),
+                   help=f"CA base URL (default: $VERIROS_SERVER, else {DEFAULT_SERVER})")
     p.add_argument("--token", default=os.environ.get("VERIROS_TOKEN"), help="bearer token (or $VERIROS_TOKEN)")
 
 
@@ -43,10 +44,22 @@ def _err(msg: str) -> int:
     return 1
 
 
-def _open_db(args: argparse.Namespace) -> Any:
+class NoDatabase(Exception):
+    pass
+
+
+def _open_db(args: argparse.Namespace, *, create: bool = True) -> Any:
+    """The data directory's database, migrated. Commands that only read refuse a directory without one (a
+    mistyped --data-dir would otherwise look like an empty, healthy CA); others say when they made one."""
     from app.db import make_engine, upgrade
 
     settings = _settings(args)
+    db = settings.data_dir / "veriros.db"
+    if settings.db_url is None and not db.exists():
+        if not create:
+            raise NoDatabase(f"no database in {settings.data_dir.resolve()}: is --data-dir (or "
+                             "$VERIROS_DATA_DIR) the directory `veriros serve` uses?")
+        print(f"veriros: note: created a new database in {settings.data_dir.resolve()}", file=sys.stderr)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     upgrade(settings.database_url)
     return make_engine(settings.database_url)
@@ -93,7 +106,7 @@ def cmd_token_list(args: argparse.Namespace) -> int:
 
     from app.auth import list_tokens
 
-    with Session(_open_db(args)) as s:
+    with Session(_open_db(args, create=False)) as s:
         for t in list_tokens(s):
             state = f"revoked {t.revoked_at:%Y-%m-%dT%H:%M:%SZ}" if t.revoked_at else "active"
             print(f"{t.id}\t{t.role}\t{t.robot_id or '-'}\t{t.created_at:%Y-%m-%dT%H:%M:%SZ}\t{state}\t{t.label or ''}")
@@ -107,7 +120,7 @@ def cmd_token_revoke(args: argparse.Namespace) -> int:
     from app.errors import VerirosError
 
     try:
-        with Session(_open_db(args)) as s:
+        with Session(_open_db(args, create=False)) as s:
             row = revoke_token(s, args.token_id)
     except VerirosError as exc:
         return _err(exc.message)
@@ -145,13 +158,17 @@ def _error_text(resp: Any) -> str:
 def cmd_admit(args: argparse.Namespace) -> int:
     import httpx
 
+    from app.errors import VerirosError
+
     try:
         raw = Path(args.mission).read_bytes()
         jsonio.loads(raw)
     except OSError as exc:
         return _err(f"cannot read {args.mission}: {exc.strerror}")
-    except Exception as exc:  # noqa: BLE001 - any parse failure is a user error here
-        return _err(f"{args.mission} is not valid JSON: {exc}")
+    except VerirosError as exc:
+        hint = " (a waypoint list? `veriros extract` turns it into an admission request)" \
+            if args.mission.endswith((".yaml", ".yml")) else ""
+        return _err(f"{args.mission}: {exc.message}{hint}")
     try:
         with _http(args) as c:
             resp = c.post("/v1/admissions", content=raw, headers={"Content-Type": "application/json"})
@@ -197,15 +214,18 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from app.errors import VerificationFailed
 
     try:
-        token = Path(args.file).read_text().strip()
+        text = Path(args.file).read_text().strip()
     except OSError as exc:
         return _err(f"cannot read {args.file}: {exc.strerror}")
-    if token.startswith("{"):
+    token: str | None = text
+    if text.startswith("{"):
         try:  # accept a whole JSON answer (certificate, status, revocation list) as well as a bare JWS
-            doc = json.loads(token)
-            token = doc.get("jws") or doc.get("certificate", {}).get("jws") or token
+            doc = json.loads(text)
+            token = doc.get("jws") or doc.get("certificate", {}).get("jws")
         except (ValueError, AttributeError):
-            pass
+            token = None
+    if not isinstance(token, str) or not token:
+        return _err(f"{args.file} is JSON but holds no 'jws' (a certificate, status or revocation answer)")
     try:
         if args.jwks:
             jwks = json.loads(Path(args.jwks).read_text())
@@ -258,7 +278,7 @@ def cmd_ledger_verify(args: argparse.Namespace) -> int:
     from app.db import make_engine
     from app.ledger import repository
 
-    _open_db(args).dispose()
+    _open_db(args, create=False).dispose()
     engine = make_engine(_settings(args).database_url, begin="DEFERRED")  # a read snapshot: never blocks writers
     with engine.connect() as conn:
         result = repository.verify(conn)
@@ -285,8 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="run the HTTP service (applies migrations, creates the key on first start)")
     _data_dir_arg(p)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_serve)
@@ -355,8 +375,14 @@ def main(argv: list[str] | None = None) -> int:
     handler: Handler = args.func
     try:
         return handler(args)
+    except NoDatabase as exc:
+        return _err(str(exc))
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # `veriros admit ... | head -1`: the reader left; the command itself already succeeded.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -69,7 +69,7 @@ def validation_message(exc: RequestValidationError, body: Any) -> tuple[str, str
         if isinstance(jobs, list) and loc[1] < len(jobs) and isinstance(jobs[loc[1]], dict):
             jid = jobs[loc[1]].get("id")
             if isinstance(jid, str):
-                return field, f"job {jid!r}: {field}: {msg}"
+                return field, f"{field}: job {jid!r}: {msg}"
     if err.get("type") == "missing":
         return field, f"{field}: field required"
     if err.get("type") == "extra_forbidden":

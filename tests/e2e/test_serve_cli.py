@@ -88,3 +88,20 @@ def test_cli_errors_are_clear(server: Server, tmp_path: Path) -> None:
     assert out.returncode == 1 and "jobs[0].wcet" in out.stderr and "Traceback" not in out.stderr
     out = server.cli("token", "create", "--role", "robot", "--data-dir", str(server.data_dir))
     assert out.returncode == 1 and "robot-id" in out.stderr
+
+
+def test_read_only_commands_refuse_a_data_dir_without_a_database(server: Server, tmp_path: Path) -> None:
+    for args in (["ledger", "verify"], ["token", "list"]):
+        out = server.cli(*args, "--data-dir", str(tmp_path / "typo"))
+        assert out.returncode == 1 and "no database in" in out.stderr, out.stderr
+        assert not (tmp_path / "typo" / "veriros.db").exists()
+    ok = server.cli("ledger", "verify", "--data-dir", str(server.data_dir))
+    assert ok.returncode == 0 and '"ok": true' in ok.stdout
+
+
+def test_verify_a_json_file_without_a_jws_and_admit_a_yaml_file(server: Server, tmp_path: Path) -> None:
+    out = server.cli("verify", str(write(tmp_path / "m.json", CASES["A"]["request"])), "--jwks", "x")
+    assert out.returncode == 1 and "holds no 'jws'" in out.stderr
+    (tmp_path / "w.yaml").write_text("waypoints: []\n")
+    out = server.cli("admit", str(tmp_path / "w.yaml"), "--server", server.url, "--token", "x")
+    assert out.returncode == 1 and "veriros extract" in out.stderr and "Traceback" not in out.stderr

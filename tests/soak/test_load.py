@@ -20,7 +20,14 @@ from app import jsonio
 from tests.e2e.conftest import Server
 from tests.soak.conftest import env_float, env_int
 from tests.soak.fleet import (
-    Acks, evidence_seqs, ledger_ok, mission, robot_tokens, script, summary_ms, wait_caught_up,
+    Acks,
+    evidence_seqs,
+    ledger_ok,
+    mission,
+    robot_tokens,
+    script,
+    summary_ms,
+    wait_caught_up,
 )
 
 SECONDS = env_float("VERIROS_SOAK_SECONDS", 60)

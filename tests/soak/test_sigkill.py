@@ -13,7 +13,14 @@ from tests.e2e.conftest import Server
 from tests.security.support import post_json
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
-    Acks, entries, evidence_seqs, ledger_ok, mission, post_until_acked, robot_tokens, script,
+    Acks,
+    entries,
+    evidence_seqs,
+    ledger_ok,
+    mission,
+    post_until_acked,
+    robot_tokens,
+    script,
     transitions_by_mission,
     wait_caught_up,
 )
