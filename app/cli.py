@@ -260,7 +260,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = _settings(args)
-    engine = _open_db(args)
+    engine = _open_db(args, create=False)
     worker = PolicyWorker(engine, make_engine(settings.database_url, begin="DEFERRED"), poll_s=settings.worker_poll_s)
 
     def _stop(_sig: int, _frame: Any) -> None:
