@@ -32,6 +32,7 @@ from app.policy.rules import MIN_GAMMA
 from app.stl import check_stl
 
 CERT_FORMAT = "veriros.admission-certificate/v1"
+MAX_PERIOD_S = 10 * 365 * 86400   # a policy period longer than any certificate's validity can be (schemas.py)
 CERT_TYP = "veriros-cert+jwt"
 DEFAULT_POLICY: dict[str, Any] = {"alpha": Decimal("0.5"), "k": 3, "delta_rev_s": Decimal("5.0"),
                                   "gamma": Decimal("0.05"), "prob_test": "significant", "min_trials": None,
@@ -89,8 +90,10 @@ def resolve_policy(p: PolicyIn) -> dict[str, Any]:
     _min_gamma(merged["gamma"], "policy.gamma")
     if merged["delta_rev_s"] <= 0:
         raise InvalidInput("policy.delta_rev_s must be > 0", field="policy.delta_rev_s")
-    if merged["stale_after_s"] is not None and merged["stale_after_s"] <= 0:
-        raise InvalidInput("policy.stale_after_s must be > 0", field="policy.stale_after_s")
+    if merged["stale_after_s"] is not None and not 0 < merged["stale_after_s"] <= MAX_PERIOD_S:
+        raise InvalidInput(f"policy.stale_after_s must be in (0, {MAX_PERIOD_S}]", field="policy.stale_after_s")
+    if merged["delta_rev_s"] > MAX_PERIOD_S:
+        raise InvalidInput(f"policy.delta_rev_s must be at most {MAX_PERIOD_S}", field="policy.delta_rev_s")
     return merged
 
 

@@ -43,12 +43,17 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            if takes_body and not req.headers.get("authorization"):
-                # Every body-taking route needs a token: an anonymous caller gets 401, not parser feedback,
-                # and the CA does not parse a body nobody may send.
+            if takes_body:
+                # Every body-taking route needs a token: authenticate before reading the body, so an unknown
+                # caller gets 401, not parser feedback, and the CA parses no body nobody may send. (A
+                # primary-key lookup on the read engine; in WAL mode it never waits for writers.)
                 from app.api.errors import domain_error_response
 
-                return domain_error_response(Unauthenticated("missing bearer token"))
+                try:
+                    with Session(request.app.state.read_engine) as s:
+                        req.state.principal = authenticate(s, bearer(req))
+                except VerirosError as exc:
+                    return domain_error_response(exc)
             if takes_body and await req.body():
                 # Parse here, so a bad body is our own 4xx (FastAPI would turn any parse error into a bare 400).
                 try:
@@ -95,7 +100,8 @@ def bearer(request: Request) -> str | None:
 
 
 def get_principal(request: Request, session: Annotated[Session, Depends(get_read_session)]) -> Principal:
-    return authenticate(session, bearer(request))
+    known: Principal | None = getattr(request.state, "principal", None)   # set by DecimalRoute for body routes
+    return known if known is not None else authenticate(session, bearer(request))
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

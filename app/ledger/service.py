@@ -763,7 +763,12 @@ def recertify_request(old_payload: Mapping[str, Any], overrides: Mapping[str, An
         "validity_s": max(1, validity),
     }
     for k, v in overrides.items():
-        if v is not None:
+        if v is None:
+            continue
+        if k in ("policy", "bindings") and isinstance(v, Mapping):
+            # merged field by field over the old certificate's, as an admission merges over the defaults
+            req[k] = {**req[k], **{kk: vv for kk, vv in v.items() if vv is not None}}
+        else:
             req[k] = v
     return req
 
@@ -795,14 +800,15 @@ def recertify(read_session: Session, session: Session, keystore: Any, cert_id: s
     decision, policy = admission.evaluate(req, max_jobs=max_jobs, opts=opts)
     if isinstance(decision, Rejected):
         return admission.Answer(200, admission.rejection_json(decision))
-    session.connection()  # take the write lock before re-reading the old certificate
+    # Build and sign before taking the write lock (large certificates take seconds); `issue` only stages the row.
+    row, payload = admission.issue(session, keystore, req, decision, policy, ca_name=ca_name, supersedes=cert_id)
     try:
+        session.connection()  # take the write lock before re-reading the old certificate
         current = session.get(Certificate, cert_id)
         if current is None:
             raise NotFound(f"no certificate {cert_id}", field="id")
         if current.superseded_by is not None:
             raise Conflict(f"certificate {cert_id} is already superseded by {current.superseded_by}", field="id")
-        row, payload = admission.issue(session, keystore, req, decision, policy, ca_name=ca_name, supersedes=cert_id)
         record_admission(session, row, payload)
         current.superseded_by = row.id
         session.add(current)

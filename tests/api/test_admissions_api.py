@@ -258,3 +258,30 @@ def test_tiny_gamma_is_refused_before_the_gate(client: TestClient, auth: Any, ca
 def test_empty_body_is_422_not_415(client: TestClient, auth: Any) -> None:
     r = client.post("/v1/admissions", headers=auth("fleet"))
     assert r.status_code == 422, r.text
+
+
+def test_unknown_token_with_a_malformed_body_is_401(client: TestClient) -> None:
+    for path in ("/v1/admissions", "/v1/repairs"):
+        r = client.post(path, content=b"{bad", headers={"Authorization": "Bearer nope",
+                                                         "Content-Type": "application/json"})
+        assert r.status_code == 401, r.text
+
+
+def test_huge_policy_periods_are_422_not_500(client: TestClient, auth: Any, cases: Any) -> None:
+    for pol, field in (({"stale_after_s": 999999999999}, "policy.stale_after_s"),
+                       ({"delta_rev_s": 999999999999}, "policy.delta_rev_s")):
+        r = post(client, "/v1/admissions", dict(cases["A"]["request"], policy=pol), auth("fleet"))
+        assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
+
+
+def test_recertify_merges_a_policy_override_over_the_old_policy(client: TestClient, auth: Any, cases: Any) -> None:
+    fleet = auth("fleet")
+    req = dict(cases["A"]["request"], policy={"alpha": 0.8, "k": 7})
+    old = post(client, "/v1/admissions", req, fleet).json()["certificate"]["id"]
+    r = post(client, f"/v1/certificates/{old}/recertify", {"policy": {"delta_rev_s": 9}}, fleet)
+    assert r.status_code == 201, r.text
+    new = jsonio.loads(r.content)["certificate"]["payload"]
+    assert new["supersedes"] == old
+    assert (new["policy"]["alpha"], new["policy"]["k"], new["policy"]["delta_rev_s"]) == (Decimal("0.8"), 7, 9)
+    st = client.get(f"/v1/certificates/{old}/status").json()
+    assert st["status"] == "revoked" and st["reason"] == "superseded"
