@@ -195,6 +195,16 @@ def due_stale(conn: Connection, now_text: str, limit: int) -> list[StoredStatus]
               "ORDER BY stale_at LIMIT ?", (now_text, limit))]
 
 
+def with_evidence_after(conn: Connection, seq: int, certificate_ids: list[str]) -> set[str]:
+    """Which of these certificates have evidence entries after `seq` (not yet applied by the worker)."""
+    if not certificate_ids:
+        return set()
+    marks = ",".join("?" * len(certificate_ids))
+    return {r[0] for r in _rows(
+        conn, f"SELECT DISTINCT certificate_id FROM ledger_entries WHERE seq > ? AND kind = 'evidence' "
+              f"AND certificate_id IN ({marks})", (seq, *certificate_ids))}
+
+
 # ---------------------------------------------------------------------------------------------------- worker
 
 

@@ -162,7 +162,9 @@ class PolicyWorker:
                 return PassResult()
             try:
                 res = self._evidence_pass()
-                if res.entries == 0 and self.clock() >= self._next_timer:
+                # Timers run on their own schedule, backlog or not: under steady evidence from other robots a
+                # silent robot's certificate must still turn stale (SPEC §7).
+                if self.clock() >= self._next_timer:
                     res.transitions += self._timer_pass()
                     self._next_timer = self.clock() + self.timer_every_s
                 self.passes += 1
@@ -260,11 +262,13 @@ class PolicyWorker:
         with self.engine.connect() as wc:
             with wc.begin():
                 self._fence(wc, cursor)
-                if repo.head(wc).seq != cursor:
-                    return 0  # unapplied evidence arrived: apply it first, it may refresh these certificates
+                # A certificate with evidence not yet applied is left to the evidence pass: it may refresh it.
+                busy = repo.with_evidence_after(wc, cursor, [d.certificate_id for d in due])
                 recorded_at = format_recorded_at(now)
                 updates = []
                 for old in due:
+                    if old.certificate_id in busy:
+                        continue
                     meta = metas[old.certificate_id]
                     state = rules.state_from_json(json.loads(old.state_json))
                     state, tr = rules.check_stale(meta.policy, state, now)

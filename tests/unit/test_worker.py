@@ -255,6 +255,20 @@ def test_stale_evidence_timer(env: Env) -> None:
     assert env.status(cert).status == "valid"  # k = 1 ok observation recovers
 
 
+def test_a_silent_robot_turns_stale_while_others_keep_the_worker_busy(env: Env) -> None:
+    silent = env.admit("quiet", policy={"stale_after_s": D("0.2"), "k": 1})
+    busy = env.admit("chatty", policy={"stale_after_s": D("0.2"), "k": 1})
+    w = env.worker(timer_every_s=0, batch=1)          # one entry a pass: there is always a backlog below
+    w.drain()
+    time.sleep(0.25)
+    env.post(busy, [timing(i, "5") for i in range(1, 6)])
+    w.run_once()                                       # applies one of chatty's tuples; 4 are still pending
+    assert env.status(silent).reason == "stale_evidence"     # the timer did not wait for the backlog
+    assert env.status(busy).status == "valid"          # its own unapplied evidence is left to the evidence pass
+    w.drain()
+    assert env.status(busy).status == "valid"
+
+
 def test_revoked_certificate_keeps_storing_evidence(env: Env) -> None:
     cert = env.admit("r1")
     with Session(env.engine) as s:
