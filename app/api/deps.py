@@ -43,24 +43,24 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            if takes_body:
-                # Every body-taking route needs a token: authenticate before reading the body, so an unknown
-                # caller gets 401, not parser feedback, and the CA parses no body nobody may send. (A
-                # primary-key lookup on the read engine; in WAL mode it never waits for writers.)
-                from app.api.errors import domain_error_response
+            from app.api.errors import domain_error_response
 
-                try:
-                    with Session(request.app.state.read_engine) as s:
-                        req.state.principal = authenticate(s, bearer(req))
-                except VerirosError as exc:
-                    return domain_error_response(exc)
+            if takes_body and not req.headers.get("authorization"):
+                # Every body-taking route needs a token: an anonymous caller gets 401 before any parsing.
+                return domain_error_response(Unauthenticated("missing bearer token"))
             if takes_body and await req.body():
                 # Parse here, so a bad body is our own 4xx (FastAPI would turn any parse error into a bare 400).
                 try:
                     await req.json()
                 except VerirosError as exc:
-                    from app.api.errors import domain_error_response
-
+                    # A bad body from an unknown caller is still 401 (SPEC §8). The token is looked up only on
+                    # this failure path; a good body is authenticated by the route (in the same worker-thread
+                    # hop as its work, which matters on the evidence hot path).
+                    try:
+                        with Session(request.app.state.read_engine) as s:
+                            authenticate(s, bearer(req))
+                    except VerirosError as auth_exc:
+                        return domain_error_response(auth_exc)
                     return domain_error_response(exc)
             return await handler(req)
 
@@ -100,8 +100,7 @@ def bearer(request: Request) -> str | None:
 
 
 def get_principal(request: Request, session: Annotated[Session, Depends(get_read_session)]) -> Principal:
-    known: Principal | None = getattr(request.state, "principal", None)   # set by DecimalRoute for body routes
-    return known if known is not None else authenticate(session, bearer(request))
+    return authenticate(session, bearer(request))
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

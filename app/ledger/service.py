@@ -382,6 +382,15 @@ def post_evidence(engine: Engine, read_engine: Engine, cert_id: str, role: str, 
     return ingest(engine, meta, prepared)
 
 
+def post_evidence_as(app_state: Any, token: str | None, cert_id: str, body: Any) -> IngestResult:
+    """`post_evidence` for a bearer token (app.auth.authenticate: unknown or revoked tokens are refused)."""
+    from app.auth import authenticate
+
+    with Session(app_state.read_engine) as s:
+        principal = authenticate(s, token)
+    return post_evidence(app_state.engine, app_state.read_engine, cert_id, principal.role, principal.robot_id, body)
+
+
 def _store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple], recorded_at: str) -> IngestResult:
     """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index."""
     existing = repo.existing_evidence(conn, meta.id, [p.robot_seq for p in prepared])

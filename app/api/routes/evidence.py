@@ -9,11 +9,11 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response, StreamingResponse
 
-from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep
+from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep, bearer
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, NOT_FOUND
 from app.api.schemas import ErrorResponse
-from app.auth import Principal, require
+from app.auth import require
 from app.ledger import service
 
 router = APIRouter(route_class=DecimalRoute, tags=["evidence"])
@@ -64,13 +64,11 @@ async def post_evidence(cert_id: str, body: Annotated[Any, Body(include_in_schem
                         request: Request) -> Response:
     """Append 1 to 1000 evidence tuples; answered only once they are durable. Retried seqs are duplicates.
 
-    The hot path of the API: the caller was authenticated by DecimalRoute before the body was parsed;
-    validation and the (group) commit run in ONE worker-thread hop instead of one per dependency.
+    The hot path of the API: authentication, validation and the (group) commit run in ONE worker-thread hop
+    instead of one per dependency, which is most of what a request costs besides the work itself.
     """
-    principal: Principal = request.state.principal
-    state = request.app.state
-    result = await run_in_threadpool(service.post_evidence, state.engine, state.read_engine, cert_id,
-                                     principal.role, principal.robot_id, body)
+    token = bearer(request)
+    result = await run_in_threadpool(service.post_evidence_as, request.app.state, token, cert_id, body)
     return JSONResponse(result.to_dict(), status_code=202)
 
 
