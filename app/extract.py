@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from app.errors import VerirosError
+from app.numbers import NumberError, as_decimal
 
 ROUTE_FORMAT = "veriros.route/v1"
 _APPROX = Context(prec=60)
@@ -70,21 +71,10 @@ class ExtractError(VerirosError):
 
 def number(value: Any, where: str, *, positive: bool = False, nonnegative: bool = False) -> Decimal:
     """A finite decimal from YAML/JSON/CLI text (floats through their shortest repr); errors name `where`."""
-    if isinstance(value, bool) or value is None:
-        raise ExtractError(f"must be a number, not {value!r}", field=where)
-    if isinstance(value, Decimal):
-        d = value
-    elif isinstance(value, int):
-        d = Decimal(value)
-    elif isinstance(value, float):
-        d = Decimal(repr(value))
-    elif isinstance(value, str):
-        try:
-            d = Decimal(value.strip().replace("_", ""))
-        except InvalidOperation:
-            raise ExtractError(f"{value!r} is not a number", field=where) from None
-    else:
-        raise ExtractError(f"must be a number, not {type(value).__name__}", field=where)
+    try:
+        d = as_decimal(value.replace("_", "") if isinstance(value, str) else value)
+    except NumberError as exc:
+        raise ExtractError(str(exc), field=where) from None
     if not d.is_finite() or abs(d) >= Decimal(10) ** 12:
         raise ExtractError(f"{value} is not a finite number below 10^12", field=where)
     if positive and d <= 0:

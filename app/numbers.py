@@ -23,27 +23,30 @@ class NumberError(ValueError):
     """A value is not a finite decimal within SPEC §1's limits."""
 
 
-def to_decimal(value: Any) -> Decimal:
-    """Convert a JSON-parsed number (Decimal, int, or str from a decimal parser) to a checked Decimal.
+def as_decimal(value: Any) -> Decimal:
+    """A Decimal from a parsed number or decimal text, exactly (floats through their shortest repr), unchecked.
 
-    Floats are accepted only through their shortest repr (they should not reach here when the body is
-    parsed with `parse_float=Decimal`). Booleans are refused.
+    Booleans and None are refused: in JSON and YAML they are not numbers even where Python says so.
     """
-    if isinstance(value, bool):
-        raise NumberError("must be a number, not a boolean")
+    if isinstance(value, bool) or value is None:
+        raise NumberError(f"must be a number, not {value!r}")
     if isinstance(value, Decimal):
-        d = value
-    elif isinstance(value, int):
-        d = Decimal(value)
-    elif isinstance(value, float):
-        d = Decimal(repr(value))
-    elif isinstance(value, str):
+        return value
+    if isinstance(value, int):
+        return Decimal(value)
+    if isinstance(value, float):
+        return Decimal(repr(value))
+    if isinstance(value, str):
         try:
-            d = Decimal(value)
-        except InvalidOperation as exc:
-            raise NumberError("must be a decimal number") from exc
-    else:
-        raise NumberError("must be a number")
+            return Decimal(value.strip())
+        except InvalidOperation:
+            raise NumberError(f"{value!r} is not a number") from None
+    raise NumberError(f"must be a number, not {type(value).__name__}")
+
+
+def to_decimal(value: Any) -> Decimal:
+    """A checked request number (SPEC §1): finite, below 10^12, at most 18 significant digits."""
+    d = as_decimal(value)
     if not d.is_finite():
         raise NumberError("must be finite")
     if abs(d) >= MAX_MAGNITUDE:
