@@ -97,9 +97,18 @@ def resolve_policy(p: PolicyIn) -> dict[str, Any]:
     return merged
 
 
-def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Analysis | None,
+def _claim_id(seen: set[str], prop_id: str, where: str) -> None:
+    if prop_id in seen:
+        raise InvalidInput(f"duplicate property id {prop_id!r}", field=f"{where}.id")
+    seen.add(prop_id)
+
+
+def resolve_properties(props: PropertiesIn | None, js: JobSet,
                        policy: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
-    """The certificate's timing and probabilistic properties with their resolved min_slack (SPEC §5)."""
+    """The certificate's timing and probabilistic properties, validated, with alpha/gamma resolved (SPEC §5).
+
+    Runs once per admission, before the gate; `with_min_slack` then fills the deadlines properties' margins.
+    """
     if props is None:
         props = PropertiesIn.model_validate({"timing": [{"id": "leg_deadlines"}]})
     index = {job.id: i for i, job in enumerate(js.jobs)}
@@ -107,9 +116,7 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
     timing: list[dict[str, Any]] = []
     for n, t in enumerate(props.timing):
         where = f"properties.timing[{n}]"
-        if t.id in seen:
-            raise InvalidInput(f"duplicate property id {t.id!r}", field=f"{where}.id")
-        seen.add(t.id)
+        _claim_id(seen, t.id, where)
         _fraction_field(t.alpha, f"{where}.alpha", high_open=False)
         alpha = t.alpha if t.alpha is not None else policy["alpha"]
         if t.kind == "deadlines":
@@ -122,10 +129,7 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
             for k, jid in enumerate(ids):
                 if jid not in index:
                     raise InvalidInput(f"unknown job id {jid!r}", field=f"{where}.jobs[{k}]")
-            entry: dict[str, Any] = {"id": t.id, "kind": "deadlines", "jobs": list(ids), "alpha": alpha}
-            if analysis is not None:
-                entry["min_slack"] = js.dec(min(analysis.slack[index[jid]] for jid in ids))
-            timing.append(entry)
+            timing.append({"id": t.id, "kind": "deadlines", "jobs": list(ids), "alpha": alpha})
         else:
             if not t.stl:
                 raise InvalidInput("an stl property needs its formula", field=f"{where}.stl")
@@ -141,9 +145,7 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
     probabilistic: list[dict[str, Any]] = []
     for n, q in enumerate(props.probabilistic):
         where = f"properties.probabilistic[{n}]"
-        if q.id in seen:
-            raise InvalidInput(f"duplicate property id {q.id!r}", field=f"{where}.id")
-        seen.add(q.id)
+        _claim_id(seen, q.id, where)
         _fraction_field(q.bound, f"{where}.bound")
         _fraction_field(q.gamma, f"{where}.gamma")
         _min_gamma(q.gamma, f"{where}.gamma")
@@ -151,6 +153,15 @@ def resolve_properties(props: PropertiesIn | None, js: JobSet, analysis: pdc.Ana
                               "gamma": q.gamma if q.gamma is not None else policy["gamma"],
                               "min_trials": q.min_trials if q.min_trials is not None else policy["min_trials"]})
     return {"timing": timing, "probabilistic": probabilistic}
+
+
+def with_min_slack(properties: dict[str, list[dict[str, Any]]], js: JobSet,
+                   analysis: pdc.Analysis) -> dict[str, list[dict[str, Any]]]:
+    """The properties with each deadlines property's min_slack: the least EDF slack of its jobs (SPEC §5)."""
+    index = {job.id: i for i, job in enumerate(js.jobs)}
+    timing = [dict(p, min_slack=js.dec(min(analysis.slack[index[jid]] for jid in p["jobs"])))
+              if p["kind"] == "deadlines" else p for p in properties["timing"]]
+    return {"timing": timing, "probabilistic": properties["probabilistic"]}
 
 
 # ---------------------------------------------------------------- wire forms
@@ -253,20 +264,22 @@ def new_certificate_id() -> str:
     return "cert_" + secrets.token_hex(12)
 
 
-def evaluate(req: AdmissionRequest, *, max_jobs: int, opts: GateOptions) -> tuple[Admitted | Rejected, dict[str, Any]]:
+def evaluate(req: AdmissionRequest, *, max_jobs: int,
+             opts: GateOptions) -> tuple[Admitted | Rejected, dict[str, Any], dict[str, list[dict[str, Any]]]]:
     """Validate and decide, without touching storage (so a bad request stores nothing)."""
     js = validate_jobs(req.jobs, max_jobs)
     policy = resolve_policy(req.policy)
-    resolve_properties(req.properties, js, None, policy)      # validate before spending solver time
-    return decide(js, opts), policy
+    properties = resolve_properties(req.properties, js, policy)   # validated before spending solver time
+    return decide(js, opts), policy, properties
 
 
-def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision: Admitted, policy: dict[str, Any], *,
+def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision: Admitted, policy: dict[str, Any],
+          properties: dict[str, list[dict[str, Any]]], *,
           ca_name: str, supersedes: str | None = None) -> tuple[Certificate, dict[str, Any]]:
     """Sign and stage a certificate row in `session` (the caller commits)."""
     now = utcnow()                      # stored with microseconds: it orders the certificate list
     cert_id = new_certificate_id()
-    properties = resolve_properties(req.properties, decision.jobset, decision.analysis, policy)
+    properties = with_min_slack(properties, decision.jobset, decision.analysis)
     payload = build_payload(req, decision, cert_id=cert_id, ca_name=ca_name, now=now, policy=policy,
                             properties=properties, supersedes=supersedes)
     payload_text = jsonio.dumps(payload)          # encoded once: signed, stored and answered as these bytes
@@ -314,11 +327,11 @@ def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jo
         session.rollback()    # end that read now: the write lock must not be held while the gate runs
         if replay is not None:
             return replay
-    decision, policy = evaluate(req, max_jobs=max_jobs, opts=opts)
+    decision, policy, properties = evaluate(req, max_jobs=max_jobs, opts=opts)
     if isinstance(decision, Rejected):
         answer = Answer(200, rejection_json(decision))
     else:
-        row, payload = issue(session, keystore, req, decision, policy, ca_name=ca_name)
+        row, payload = issue(session, keystore, req, decision, policy, properties, ca_name=ca_name)
         answer = admitted_answer(row)
         on_certificate_issued(session, row, payload)
     if idempotency_key is not None:

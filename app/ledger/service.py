@@ -797,11 +797,12 @@ def recertify(read_session: Session, session: Session, keystore: Any, cert_id: s
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err.get("loc", ())) or "body"
         raise InvalidInput(f"{where}: {err.get('msg', 'invalid value')}", field=where) from None
-    decision, policy = admission.evaluate(req, max_jobs=max_jobs, opts=opts)
+    decision, policy, properties = admission.evaluate(req, max_jobs=max_jobs, opts=opts)
     if isinstance(decision, Rejected):
         return admission.Answer(200, admission.rejection_json(decision))
     # Build and sign before taking the write lock (large certificates take seconds); `issue` only stages the row.
-    row, payload = admission.issue(session, keystore, req, decision, policy, ca_name=ca_name, supersedes=cert_id)
+    row, payload = admission.issue(session, keystore, req, decision, policy, properties, ca_name=ca_name,
+                                   supersedes=cert_id)
     try:
         session.connection()  # take the write lock before re-reading the old certificate
         current = session.get(Certificate, cert_id)
