@@ -207,12 +207,12 @@ def gantt_svg(jobs: Sequence[GanttJob], pieces: Iterable[GanttPiece], *, bands: 
                    f'x1="{_n(xd)}" x2="{_n(xd)}" y1="{y + 1}" y2="{y + lane - 1}">'
                    f'<title>{escape(j.id)} deadline {dec_text(j.deadline)} s</title></line>')
     for p in pieces:
-        i = lane_of.get(p.job)
-        if i is None:
+        at = lane_of.get(p.job)
+        if at is None:
             continue
         x1, x2 = scale.x(p.start), scale.x(p.end)
-        y = TOP_PAD + i * lane + (lane - bar) / 2
-        out.append(f'<rect class="piece" x="{_n(x1)}" y="{_n(y)}" width="{_n(max(x2 - x1, 0))}" height="{bar}" '
+        top = TOP_PAD + at * lane + (lane - bar) / 2
+        out.append(f'<rect class="piece" x="{_n(x1)}" y="{_n(top)}" width="{_n(max(x2 - x1, 0))}" height="{bar}" '
                    f'data-job="{_attr(p.job)}" data-start="{dec_text(p.start)}" data-end="{dec_text(p.end)}">'
                    f'<title>{escape(p.job)} runs {dec_text(p.start)}–{dec_text(p.end)} s</title></rect>')
     out.append(_time_axis(scale, TOP_PAD + plot_h))
