@@ -141,6 +141,8 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
     for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
               ledger.router):
         app.include_router(r)
+    from app.ui.routes import install as install_dashboard  # the dashboard at /ui/ (SPEC §15)
+    install_dashboard(app)
     app.add_middleware(RequestMetrics, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app
