@@ -177,6 +177,9 @@ def gantt_svg(jobs: Sequence[GanttJob], pieces: Iterable[GanttPiece], *, bands: 
         f'<title id="gantt-title">{escape(title)}</title><desc id="gantt-desc">{escape(desc)}</desc>',
     ]
     plot_h = lane * len(jobs)
+    for i in range(1, len(jobs), 2):
+        out.append(f'<rect class="lane-alt" x="{PLOT_LEFT}" y="{TOP_PAD + i * lane}" width="{PLOT_WIDTH}" '
+                   f'height="{lane}"/>')
     for b in bands:
         x1, x2 = scale.x(b.t1), scale.x(b.t2)
         out.append(f'<rect class="band {_attr(b.kind)}" x="{_n(x1)}" y="{TOP_PAD}" width="{_n(max(x2 - x1, 1))}" '
@@ -185,8 +188,6 @@ def gantt_svg(jobs: Sequence[GanttJob], pieces: Iterable[GanttPiece], *, bands: 
     for i, j in enumerate(jobs):
         y = TOP_PAD + i * lane
         mid = y + lane / 2
-        if i % 2:
-            out.append(f'<rect class="lane-alt" x="{PLOT_LEFT}" y="{y}" width="{PLOT_WIDTH}" height="{lane}"/>')
         if lane >= 10:
             out.append(f'<text class="lane-label" x="{PLOT_LEFT - 6}" y="{_n(mid + 4)}" text-anchor="end">'
                        f'{escape(_short(j.id))}</text>')
