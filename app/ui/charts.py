@@ -340,18 +340,32 @@ def critical_windows(jobs: Sequence[GanttJob]) -> list[DemandWindow]:
     return out
 
 
+def demand_curve(jobs: Sequence[GanttJob], t1: Decimal) -> list[DemandWindow]:
+    """The demand of every window [t1, t2] holding a job, t2 over the deadlines: the classic demand-bound
+    staircase of one row (for t1 = 0 and equal releases, exactly the demand bound function)."""
+    held = sorted((j for j in jobs if j.release >= t1), key=lambda j: j.deadline)
+    out: list[DemandWindow] = []
+    acc = Decimal(0)
+    for k, j in enumerate(held):
+        acc += j.wcet
+        if k + 1 == len(held) or held[k + 1].deadline != j.deadline:
+            out.append(DemandWindow(t1, j.deadline, acc))
+    return out
+
+
 def demand_svg(windows: Sequence[DemandWindow], *, highlight: Sequence[DemandWindow] = (),
-               title: str = "Processor demand") -> str:
+               curve: Sequence[DemandWindow] = (), title: str = "Processor demand") -> str:
     """Demand against window length for the critical windows, with the line `demand = length`.
 
     A point on or below the line fits (its slack is what is left); a point above it is a violated window.
-    `highlight` (the tightest window, or the UNSAT core's) is drawn larger. Both axes share one scale, so the
-    line is the diagonal.
+    `highlight` (the tightest window, or the UNSAT core's) is drawn larger; `curve` (see `demand_curve`) is
+    drawn as a staircase through the highlighted window's row. Both axes share one scale, so the line is the
+    diagonal.
     """
     size, left, bottom, pad = 420, 60, 44, 16
     plot = size - left - pad
     top = pad
-    pts = list(windows) + list(highlight)
+    pts = list(windows) + list(highlight) + list(curve)
     hi = max([_f(w.length) for w in pts] + [_f(w.demand) for w in pts] + [1e-9])
     hi *= 1.05
 
@@ -370,6 +384,15 @@ def demand_svg(windows: Sequence[DemandWindow], *, highlight: Sequence[DemandWin
            f'<title id="demand-title">{escape(title)}</title><desc id="demand-desc">{escape(desc)}</desc>',
            f'<line class="identity" x1="{left}" y1="{_n(top + plot)}" x2="{_n(left + plot)}" y2="{top}">'
            '<title>demand = length</title></line>']
+    if curve:
+        steps: list[str] = []
+        prev = Decimal(0)
+        for win in curve:
+            steps.append(f"{_n(px(win.length))},{_n(py(prev))} {_n(px(win.length))},{_n(py(win.demand))}")
+            prev = win.demand
+        t1 = dec_text(curve[0].t1)
+        out.append(f'<polyline class="dbf" points="{_n(px(Decimal(0)))},{_n(py(Decimal(0)))} {" ".join(steps)}" '
+                   f'data-t1="{t1}"><title>demand of [{t1}, t2] as t2 grows</title></polyline>')
     for cls, group in (("window", windows), ("window highlight", highlight)):
         for win in group:
             bad = win.demand > win.length

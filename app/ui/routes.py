@@ -332,7 +332,8 @@ def certificate(cert_id: str, request: Request) -> Response:
     in_view = {j.id for j in lanes}
     gantt = charts.gantt_svg(lanes, (x for x in view.pieces if x.job in in_view),
                              bands=[b for b in bands if n_jobs <= GANTT_LANES], title=f"EDF schedule of {cert_id}")
-    demand = charts.demand_svg(view.windows, highlight=[view.tightest] if view.tightest else [])
+    demand = charts.demand_svg(view.windows, highlight=[view.tightest] if view.tightest else [],
+                               curve=charts.demand_curve(view.jobs, view.tightest.t1) if view.tightest else [])
     mission_end = max([j.deadline for j in view.jobs] + [pt.t for ts in view.timing for pt in ts.points]
                       + [Decimal(1)])
     robustness = [(ts, Markup(charts.robustness_svg(ts.points, ts.threshold, t_range=(Decimal(0), mission_end),
@@ -361,6 +362,8 @@ async def revoke(cert_id: str, request: Request) -> Response:
     """The revoke button (fleet): reason `manual`, the comment recorded in the ledger entry."""
     p = signed_in(request, "fleet")
     form = await _checked_form(request, p)
+    if form.get("confirm") != "yes":
+        raise errors.InvalidInput("confirm: tick 'revocation is final' to revoke", field="confirm")
     comment = str(form.get("comment") or "").strip() or None
     if comment is not None and len(comment) > 1000:
         raise errors.InvalidInput("comment must be at most 1000 characters", field="comment")
@@ -408,7 +411,9 @@ def _repair_page(request: Request, p: Principal, text: str, status: int = 200, e
         ids = {j.id for j in lanes}
         gantt = Markup(charts.gantt_svg(lanes, (x for x in check.pieces if x.job in ids), bands=bands,
                                         title="EDF schedule of the mission"))
-        demand = Markup(charts.demand_svg(check.windows, highlight=check.violations[:20]))
+        worst = check.violations[0] if check.violations else queries.tightest_window(check.windows)
+        demand = Markup(charts.demand_svg(check.windows, highlight=check.violations[:20],
+                                          curve=charts.demand_curve(check.jobs, worst.t1) if worst else []))
     return render(request, "repair.html", status_code=status, principal=p, text=text, error=error, check=check,
                   gantt=gantt, demand=demand, applied=applied)
 

@@ -163,11 +163,12 @@ def test_revoke_button_and_a_forged_post(tab: Watched, ui_server: LocalServer, f
     sign_in(tab, fleet_token)
     tab.page.goto(f"{tab.origin}/ui/certificates/{cert['id']}")
     forged = tab.page.context.request.post(f"{tab.origin}/ui/certificates/{cert['id']}/revoke",
-                                           form={"comment": "no token"}, max_redirects=0)
+                                           form={"comment": "no token", "confirm": "yes"}, max_redirects=0)
     assert forged.status == 403  # the session cookie was sent, the CSRF token was not
     with ui_server.client() as c:
         assert c.get(f"/v1/certificates/{cert['id']}/status").json()["status"] == "valid"
     tab.page.get_by_label("Comment (recorded in the ledger)").fill("mission cancelled")
+    tab.page.get_by_label("Revocation is final").check()
     tab.page.get_by_role("button", name="Revoke").click()
     tab.page.wait_for_url("**done=revoked")
     assert tab.page.locator(f'h1 [data-status-of="{cert["id"]}"]').inner_text() == "REVOKED"

@@ -125,8 +125,10 @@ def test_revoke_needs_the_csrf_token(client: Client, fleet: str, auth: Callable[
                                headers={"Origin": "http://evil.example"}, follow_redirects=False)
     assert wrong_origin.status_code == 403
     assert client.get(f"/v1/certificates/{cid}/status").json()["status"] == "valid"
-    ok = client.post(f"/ui/certificates/{cid}/revoke", data={"csrf": csrf_for(fleet), "comment": "by hand"},
-                     follow_redirects=False)
+    unconfirmed = client.post(f"/ui/certificates/{cid}/revoke", data={"csrf": csrf_for(fleet)})
+    assert unconfirmed.status_code == 422 and '<code class="field">confirm</code>' in unconfirmed.text
+    ok = client.post(f"/ui/certificates/{cid}/revoke", data={"csrf": csrf_for(fleet), "comment": "by hand",
+                                                             "confirm": "yes"}, follow_redirects=False)
     assert ok.status_code == 303
     st = client.get(f"/v1/certificates/{cid}/status").json()
     assert (st["status"], st["reason"]) == ("revoked", "manual")
@@ -139,7 +141,8 @@ def test_auditor_sees_no_buttons_and_may_not_revoke(client: Client, make_token: 
     token = make_token("auditor")
     sign_in(client, token)
     assert "Revoke" not in client.get(f"/ui/certificates/{cid}").text
-    r = client.post(f"/ui/certificates/{cid}/revoke", data={"csrf": csrf_for(token)}, follow_redirects=False)
+    r = client.post(f"/ui/certificates/{cid}/revoke", data={"csrf": csrf_for(token), "confirm": "yes"},
+                    follow_redirects=False)
     assert r.status_code == 403
     assert client.get("/ui/repair").status_code == 403
 

@@ -142,3 +142,12 @@ def test_dec_text_is_canonical() -> None:
 def test_no_external_reference_in_any_chart() -> None:
     svg = charts.gantt_svg(PAPER_A, []) + charts.demand_svg(charts.critical_windows(PAPER_A))
     assert not re.search(r"(href|src)=", svg)
+
+
+def test_demand_curve_is_the_row_staircase() -> None:
+    curve = charts.demand_curve(PAPER_A, D(0))
+    assert [(w.t2, w.demand) for w in curve] == [(D(4), D("1.5")), (D(6), D("3.5")), (D("7.5"), D("5.1"))]
+    assert [(w.t2, w.demand) for w in charts.demand_curve(PAPER_A, D(1))] == [(D(6), D(2)), (D("7.5"), D("3.6"))]
+    root = parse(charts.demand_svg(charts.critical_windows(PAPER_A), curve=curve))
+    line = root.find(SVG + "polyline[@class='dbf']")
+    assert line is not None and len((line.get("points") or "").split()) == 1 + 2 * len(curve)
