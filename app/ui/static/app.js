@@ -24,8 +24,8 @@
         badge.title = s.reason || "";
         if (note) {
           note.hidden = false;
-          note.textContent = id + " is now " + s.status + (s.reason ? " (" + s.reason + ")" : "") +
-            " — reload for the new history.";
+          note.textContent = id + " is now " + s.status + (s.reason ? " (" + s.reason + ")" : "") + "." +
+            (note.getAttribute("data-live-note") ? " " + note.getAttribute("data-live-note") : "");
         }
       });
       document.querySelectorAll("[data-reason-of]").forEach(function (cell) {
@@ -43,6 +43,6 @@
       .catch(function () { /* the server is restarting or unreachable: try again next period */ })
       .then(function () { setTimeout(poll, period); });
   }
-  if (note && !note.textContent) { note.hidden = false; }
+  if (note) { note.hidden = false; }
   setTimeout(poll, period);
 })();
