@@ -235,12 +235,15 @@ def tightest_window(windows: Sequence[charts.DemandWindow]) -> charts.DemandWind
     return min(windows, key=lambda w: (w.slack, w.t1, w.t2)) if windows else None
 
 
+# Served by the partial index of migration 0006 (the WHERE must keep `kind != 'evidence'` to use it).
+HISTORY_QUERY = ("SELECT seq, kind, body, recorded_at, hash FROM ledger_entries "
+                 "WHERE certificate_id = ? AND kind != 'evidence' ORDER BY seq")
+
+
 def history(conn: Connection, cert_id: str) -> list[HistoryEntry]:
     """The certificate's admission, status and revocation entries in ledger order."""
     out = []
-    for seq, kind, body, recorded_at, h in conn.exec_driver_sql(
-            "SELECT seq, kind, body, recorded_at, hash FROM ledger_entries "
-            "WHERE certificate_id = ? AND kind != 'evidence' ORDER BY seq", (cert_id,)).fetchall():
+    for seq, kind, body, recorded_at, h in conn.exec_driver_sql(HISTORY_QUERY, (cert_id,)).fetchall():
         b = json.loads(body)
         out.append(HistoryEntry(int(seq), kind, recorded_at, h, b.get("status", "valid" if kind == "admission"
                                                                        else None),

@@ -1,0 +1,55 @@
+"""The dashboard's own queries: status history uses its partial index; pages count and order correctly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from app.db import make_engine, upgrade
+from app.ui import queries
+
+
+def test_history_query_uses_the_partial_index(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'v.db'}"
+    upgrade(url)
+    engine = make_engine(url, begin="DEFERRED")
+    try:
+        with engine.connect() as conn:
+            plan = conn.exec_driver_sql("EXPLAIN QUERY PLAN " + queries.HISTORY_QUERY, ("cert_x",)).fetchall()
+            assert "ix_ledger_entries_certificate_history" in " ".join(str(r) for r in plan)
+            assert queries.history(conn, "cert_x") == []
+    finally:
+        engine.dispose()
+
+
+def test_pretty_json_keeps_exact_decimals() -> None:
+    from decimal import Decimal
+
+    from app import jsonio
+
+    text = queries.pretty_json({"jobs": [{"id": "a", "release": Decimal("0.10"), "wcet": Decimal("1E-7"),
+                                          "deadline": 3}], "x": None, "n": "é"})
+    assert jsonio.loads(text) == {"jobs": [{"id": "a", "release": Decimal("0.1"), "wcet": Decimal("0.0000001"),
+                                            "deadline": 3}], "x": None, "n": "é"}
+    assert "1E-7" not in text and "0.0000001" in text
+
+
+def test_page_applies_expiry_with_an_injected_clock(client, auth, cases) -> None:  # type: ignore[no-untyped-def]
+    from datetime import datetime, timedelta, timezone
+
+    from sqlmodel import Session
+
+    r = client.post("/v1/admissions", json={**cases["A"]["request"], "validity_s": 60}, headers=auth("fleet"))
+    assert r.status_code == 201
+    cid = r.json()["certificate"]["id"]
+    later = datetime.now(timezone.utc) + timedelta(seconds=120)
+    with Session(client.app.state.read_engine) as s:
+        conn = s.connection()
+        now_page = queries.certificate_page(conn, robot_id=None, mission_id=None, status="valid", page=1, per_page=5)
+        assert [row.id for row in now_page.rows] == [cid] and now_page.total == 1
+        expired = queries.certificate_page(conn, robot_id=None, mission_id=None, status="expired", page=1,
+                                           per_page=5, now=later)
+        assert [(row.id, row.status, row.reason) for row in expired.rows] == [(cid, "expired", "expired")]
+        assert queries.certificate_page(conn, robot_id=None, mission_id=None, status="valid", page=1, per_page=5,
+                                        now=later).total == 0
+        assert queries.statuses(conn, [cid, "cert_unknown"], now=later) == {
+            cid: {"status": "expired", "reason": "expired", "property_id": None, "since": expired.rows[0].since}}
