@@ -307,8 +307,12 @@ def certificates(request: Request) -> Response:
 @router.get("/api/statuses")
 def status_feed(request: Request) -> Response:
     """Current statuses of the certificates a page shows (the live badges poll this; at most 500 ids)."""
-    if _principal(request) is None:
+    p = _principal(request)
+    if p is None:
         return JSONResponse({"error": {"code": "unauthenticated", "message": "sign in first"}}, status_code=401)
+    if not p.has("fleet", "auditor"):
+        return JSONResponse({"error": {"code": "forbidden", "message": f"role '{p.role}' may not do this"}},
+                            status_code=403)
     ids = [i for i in request.query_params.get("ids", "").split(",") if i][:500]
     with Session(request.app.state.read_engine) as s:
         return JSONResponse({"statuses": queries.statuses(s.connection(), ids)},

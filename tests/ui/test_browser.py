@@ -143,10 +143,15 @@ def test_evidence_turns_the_badge_warn_without_a_reload(tab: Watched, ui_server:
     assert badge.inner_text() == "VALID"
     tab.page.evaluate("window.__not_reloaded = true")
     payload = cert["payload"]
+    base = {"property_id": "leg_deadlines", "pta_hash": payload["pta"]["hash"],
+            "config_sha256": payload["bindings"]["config_sha256"]}
     with ui_server.client(robot) as c:
         r = c.post(f"/v1/certificates/{cert['id']}/evidence", json={"tuples": [
-            {"seq": 1, "t": 3.5, "property_id": "leg_deadlines", "job_id": "leg-1", "robustness": 0.5,
-             "pta_hash": payload["pta"]["hash"], "config_sha256": payload["bindings"]["config_sha256"]}]})
+            {**base, "seq": 1, "t": 3.5, "job_id": "leg-1", "robustness": 2.5},
+            {**base, "seq": 2, "t": 6.5, "job_id": "leg-2", "robustness": 4.5}]})
+        assert r.status_code == 202, r.text
+        r = c.post(f"/v1/certificates/{cert['id']}/evidence", json={"tuples": [
+            {**base, "seq": 3, "t": 13.5, "job_id": "leg-3", "robustness": 0.5}]})
         assert r.status_code == 202, r.text
     tab.page.wait_for_function(f"""() => document.querySelector('[data-status-of="{cert["id"]}"]')
                                    .textContent.trim() === 'WARN'""", timeout=15000)
@@ -154,7 +159,10 @@ def test_evidence_turns_the_badge_warn_without_a_reload(tab: Watched, ui_server:
     assert "degraded" in badge.get_attribute("class")
     tab.page.screenshot(path=str(screenshots / "certificates.png"), full_page=True)
     tab.page.goto(f"{tab.origin}/ui/certificates/{cert['id']}")
+    assert tab.page.locator("svg.robustness circle.obs").count() == 3
     assert tab.page.locator("svg.robustness circle.obs.fail").count() == 1
+    assert "robustness" in tab.page.locator("table.history").inner_text()
+    tab.page.screenshot(path=str(screenshots / "certificate-degraded.png"), full_page=True)
     tab.assert_clean()
 
 
@@ -231,4 +239,23 @@ def test_keyboard_reaches_the_main_controls(tab: Watched, ui_server: LocalServer
     labels = tab.page.evaluate("""() => [...document.querySelectorAll('input:not([type=hidden]), select, textarea')]
         .filter(e => !(e.labels && e.labels.length) && !e.getAttribute('aria-label')).map(e => e.name)""")
     assert labels == []
+    tab.assert_clean()
+
+
+def test_wilson_chart_of_a_probabilistic_property(tab: Watched, ui_server: LocalServer, fleet_token: str,
+                                                  screenshots: Path) -> None:
+    cert = admit(ui_server, fleet_token, case="C", robot="amr-prob")
+    robot = token_for(ui_server, "robot", "amr-prob")
+    payload = cert["payload"]
+    tuples = [{"seq": i, "t": i, "property_id": "perception_fail", "counters": {"failures": 4, "trials": 50},
+               "pta_hash": payload["pta"]["hash"], "config_sha256": payload["bindings"]["config_sha256"]}
+              for i in range(1, 5)]
+    with ui_server.client(robot) as c:
+        assert c.post(f"/v1/certificates/{cert['id']}/evidence", json={"tuples": tuples}).status_code == 202
+    sign_in(tab, fleet_token)
+    tab.page.goto(f"{tab.origin}/ui/certificates/{cert['id']}")
+    final = tab.page.locator("svg.wilson line.final")
+    assert final.get_attribute("data-trials") == "200" and final.get_attribute("data-failures") == "16"
+    assert Decimal(final.get_attribute("data-lower")) < Decimal("0.05") < Decimal(final.get_attribute("data-upper"))
+    tab.page.screenshot(path=str(screenshots / "certificate-probabilistic.png"), full_page=True)
     tab.assert_clean()

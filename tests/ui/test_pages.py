@@ -214,3 +214,47 @@ def test_pages_reference_no_other_host(client: Client, fleet: str, auth: Callabl
         assert "url(" not in r.text or "url(http" not in r.text
     assert "default-src 'self'" in client.get("/ui/certificates").headers["content-security-policy"]
     assert client.get("/ui/static/../main.py").status_code == 404
+
+
+def test_status_feed_needs_a_fleet_or_auditor_session(client: Client, make_token: Callable[..., str],
+                                                      auth: Callable[..., dict[str, str]],
+                                                      cases: dict[str, Any]) -> None:
+    cid = admit(client, auth, cases["A"])
+    assert client.get(f"/ui/api/statuses?ids={cid}").status_code == 401
+    client.cookies.set(SESSION_COOKIE, make_token("robot", "amr-a"), path="/ui")  # a hand-made cookie
+    assert client.get(f"/ui/api/statuses?ids={cid}").status_code == 403
+    assert client.get("/ui/certificates").status_code == 403
+    client.cookies.clear()
+    sign_in(client, make_token("auditor"))
+    feed = client.get(f"/ui/api/statuses?ids={cid},cert_unknown")
+    assert feed.status_code == 200 and list(feed.json()["statuses"]) == [cid]
+    assert feed.json()["statuses"][cid]["status"] == "valid"
+
+
+def test_wilson_interval_of_a_probabilistic_property(client: Client, fleet: str, make_token: Callable[..., str],
+                                                     auth: Callable[..., dict[str, str]],
+                                                     cases: dict[str, Any]) -> None:
+    from decimal import Decimal
+
+    from app.policy.rules import wilson_interval
+
+    case = cases["C"]
+    cid = admit(client, auth, case)
+    cert = client.get(f"/v1/certificates/{cid}", headers=auth("fleet")).json()
+    payload = cert["payload"]
+    prob = payload["properties"]["probabilistic"][0]
+    robot = {"Authorization": f"Bearer {make_token('robot', payload['sub'])}"}
+    tuples = [{"seq": i, "t": i, "property_id": prob["id"], "counters": {"failures": 1 if i % 4 == 0 else 0,
+                                                                         "trials": 1},
+               "pta_hash": payload["pta"]["hash"], "config_sha256": payload["bindings"]["config_sha256"]}
+              for i in range(1, 41)]
+    r = client.post(f"/v1/certificates/{cid}/evidence", json={"tuples": tuples}, headers=robot)
+    assert r.status_code == 202, r.text
+    page = client.get(f"/ui/certificates/{cid}")
+    lo, hi = wilson_interval(10, 40, Decimal(str(prob["gamma"])))
+    final = re.search(r'class="final (\w+)"[^>]*data-lower="([^"]+)" data-upper="([^"]+)" data-trials="40" '
+                      r'data-failures="10"', page.text)
+    assert final is not None, page.text[-3000:]
+    assert (Decimal(final.group(2)), Decimal(final.group(3))) == (lo.normalize(), hi.normalize())
+    assert final.group(1) == ("over" if lo > Decimal(str(prob["bound"])) else "open")
+    assert "10 failures in 40 trials" in page.text
