@@ -353,6 +353,22 @@ def demand_curve(jobs: Sequence[GanttJob], t1: Decimal) -> list[DemandWindow]:
     return out
 
 
+def least_slack(curve: Sequence[DemandWindow]) -> DemandWindow | None:
+    """The window of least slack of one row (leftmost t2 on ties)."""
+    return min(curve, key=lambda w: (w.slack, w.t2)) if curve else None
+
+
+def thin_staircase(curve: Sequence[DemandWindow], max_steps: int) -> list[DemandWindow]:
+    """At most about `max_steps` steps of a staircase, evenly spaced, always keeping its least-slack step and
+    its last one (merged steps still rise monotonically, so the drawing stays a staircase)."""
+    if len(curve) <= max_steps:
+        return list(curve)
+    stride = -(-len(curve) // max_steps)
+    keep = set(range(stride - 1, len(curve), stride)) | {len(curve) - 1}
+    low = least_slack(curve)
+    return [w for i, w in enumerate(curve) if i in keep or w is low]
+
+
 def demand_svg(windows: Sequence[DemandWindow], *, highlight: Sequence[DemandWindow] = (),
                curve: Sequence[DemandWindow] = (), title: str = "Processor demand") -> str:
     """Demand against window length for the critical windows, with the line `demand = length`.

@@ -34,6 +34,9 @@ from app.ui import charts
 STATUSES = ("valid", "degraded", "revoked", "expired")
 EVIDENCE_POINTS_MAX = 2000     # per property and chart; more are bucketed (lowest and highest per bucket)
 WILSON_STEPS_MAX = 400         # Wilson intervals computed per chart (a 50-digit sqrt each)
+CRITICAL_WINDOWS_MAX_JOBS = 5000  # row minima for every release are drawn up to this many jobs
+DEMAND_DOTS_MAX = 2000         # dots on the demand chart
+STAIRCASE_STEPS_MAX = 2000     # steps of the tightest row's staircase
 
 
 def _db_time(now: datetime) -> str:
@@ -235,6 +238,32 @@ def tightest_window(windows: Sequence[charts.DemandWindow]) -> charts.DemandWind
     return min(windows, key=lambda w: (w.slack, w.t1, w.t2)) if windows else None
 
 
+def witness_tightest(jobs: Sequence[charts.GanttJob], margins: Sequence[Decimal]) -> charts.DemandWindow | None:
+    """The tightest window from the certificate's own wcet margins, in O(n log n) at any size.
+
+    A window of least slack starts at the earliest release it holds, and that job's margin is min_slack
+    (app/gate/pdc.py argues the same); so t1 is the least release among jobs whose margin is the least, and
+    t2 the leftmost least-slack end of that row.
+    """
+    if not jobs or len(margins) != len(jobs):
+        return None
+    low = min(margins)
+    t1 = min(j.release for j, m in zip(jobs, margins) if m == low)
+    return charts.least_slack(charts.demand_curve(jobs, t1))
+
+
+def demand_windows(jobs: Sequence[charts.GanttJob]) -> list[charts.DemandWindow]:
+    """The row minima drawn on the demand chart: every row up to CRITICAL_WINDOWS_MAX_JOBS jobs, at most
+    DEMAND_DOTS_MAX dots (those of least slack, the ones a reader looks for); none for larger missions."""
+    if len(jobs) > CRITICAL_WINDOWS_MAX_JOBS:
+        return []
+    rows = charts.critical_windows(jobs)
+    if len(rows) > DEMAND_DOTS_MAX:
+        keep = set(map(id, sorted(rows, key=lambda w: (w.slack, w.t1))[:DEMAND_DOTS_MAX]))
+        rows = [w for w in rows if id(w) in keep]
+    return rows
+
+
 # Served by the partial index of migration 0006 (the WHERE must keep `kind != 'evidence'` to use it).
 HISTORY_QUERY = ("SELECT seq, kind, body, recorded_at, hash FROM ledger_entries "
                  "WHERE certificate_id = ? AND kind != 'evidence' ORDER BY seq")
@@ -306,13 +335,14 @@ def certificate_view(session: Session, cert_id: str, now: datetime | None = None
     status = service.read_status(conn, cert_id, now)
     sched = (payload.get("properties") or {}).get("schedulability") or {}
     jobs, pieces = gantt_inputs(sched)
-    windows = charts.critical_windows(jobs)
+    windows = demand_windows(jobs)
+    tightest = witness_tightest(jobs, [_dec(j["wcet_margin"]) for j in sched.get("jobs") or [] if "wcet_margin" in j])
     policy = rules.CertificatePolicy.from_payload(payload)
     timing, prob, n = _evidence_series(conn, cert_id, payload, policy)
     smt_lines = row.smt_script.count("\n") + 1
     head = "\n".join(row.smt_script.split("\n", 200)[:200])
     return CertificateView(row.id, row.robot_id, row.mission_id, payload, status, history(conn, cert_id), jobs,
-                           pieces, tightest_window(windows), windows, timing, prob, head, smt_lines,
+                           pieces, tightest, windows, timing, prob, head, smt_lines,
                            row.superseded_by, row.supersedes, n)
 
 
@@ -378,6 +408,7 @@ class MissionCheck:
     plan_reason: str | None
     min_slack: Decimal
     windows: list[charts.DemandWindow]
+    tightest: charts.DemandWindow | None = None
 
 
 def parse_mission(text: str) -> tuple[AdmissionRequest, Any]:
@@ -415,13 +446,15 @@ def check_mission(text: str, *, max_jobs: int, opts: GateOptions) -> MissionChec
     js, a = decision.jobset, decision.analysis
     jobs = [charts.GanttJob(j.id, j.release, j.wcet, j.deadline, js.dec(a.finish[i])) for i, j in enumerate(js.jobs)]
     pieces = [charts.GanttPiece(js.jobs[p.job].id, js.dec(p.start), js.dec(p.end)) for p in a.schedule]
-    windows = charts.critical_windows(jobs)
+    windows = demand_windows(jobs)
     if isinstance(decision, Rejected):
         body = admission.rejection_json(decision)
         violations = [charts.DemandWindow(js.dec(w.t1), js.dec(w.t2), js.dec(w.demand)) for w in a.violations]
         return MissionCheck(text, req, False, jobs, pieces, violations, body["unsat_core"], body["repair_hints"],
                             body["plan"], body["plan_reason"], js.dec(a.min_slack), windows)
-    return MissionCheck(text, req, True, jobs, pieces, [], None, [], None, None, js.dec(a.min_slack), windows)
+    tight = a.tightest
+    return MissionCheck(text, req, True, jobs, pieces, [], None, [], None, None, js.dec(a.min_slack), windows,
+                        charts.DemandWindow(js.dec(tight.t1), js.dec(tight.t2), js.dec(tight.demand)))
 
 
 def apply_hint(text: str, index: int, *, max_jobs: int, opts: GateOptions) -> str:

@@ -334,10 +334,15 @@ def certificate(cert_id: str, request: Request) -> Response:
         bands.append(charts.Band(t.t1, t.t2, "tightest", f"tightest window [{charts.dec_text(t.t1)}, "
                                                          f"{charts.dec_text(t.t2)}]: slack {charts.dec_text(t.slack)} s"))
     in_view = {j.id for j in lanes}
-    gantt = charts.gantt_svg(lanes, (x for x in view.pieces if x.job in in_view),
-                             bands=[b for b in bands if n_jobs <= GANTT_LANES], title=f"EDF schedule of {cert_id}")
+    scale = charts.gantt_scale(lanes)
+    # On a page of lanes, the tightest window is drawn where it overlaps the page's time range.
+    shown = [charts.Band(max(b.t1, scale.t_min), min(b.t2, scale.t_max), b.kind, b.label) for b in bands
+             if b.t1 < scale.t_max and b.t2 > scale.t_min]
+    gantt = charts.gantt_svg(lanes, (x for x in view.pieces if x.job in in_view), bands=shown, scale=scale,
+                             title=f"EDF schedule of {cert_id}")
+    curve = charts.demand_curve(view.jobs, view.tightest.t1) if view.tightest else []
     demand = charts.demand_svg(view.windows, highlight=[view.tightest] if view.tightest else [],
-                               curve=charts.demand_curve(view.jobs, view.tightest.t1) if view.tightest else [])
+                               curve=charts.thin_staircase(curve, queries.STAIRCASE_STEPS_MAX))
     mission_end = max([j.deadline for j in view.jobs] + [pt.t for ts in view.timing for pt in ts.points]
                       + [Decimal(1)])
     robustness = [(ts, Markup(charts.robustness_svg(ts.points, ts.threshold, t_range=(Decimal(0), mission_end),
@@ -346,7 +351,7 @@ def certificate(cert_id: str, request: Request) -> Response:
     wilson = [(ps, Markup(charts.wilson_svg(ps.steps, ps.bound, title=f"failure rate of {ps.id}")))
               for ps in view.probabilistic]
     pages = [(i, f"/ui/certificates/{quote(cert_id)}?lanes={i}") for i in range(0, n_jobs, GANTT_LANES)]
-    return render(request, "certificate.html", principal=p, v=view, gantt=Markup(gantt), demand=Markup(demand),
+    return render(request, "certificate.html", principal=p, v=view, rows_max=queries.CRITICAL_WINDOWS_MAX_JOBS, gantt=Markup(gantt), demand=Markup(demand),
                   robustness=robustness, wilson=wilson, lane_first=first, lane_pages=pages, lanes=GANTT_LANES,
                   done=request.query_params.get("done"), proofs=_has_log(request))
 
@@ -407,17 +412,18 @@ def _repair_page(request: Request, p: Principal, text: str, status: int = 200, e
                                                      f"{charts.dec_text(w.t2)}]: demand {charts.dec_text(w.demand)} "
                                                      f"s in {charts.dec_text(w.length)} s")
                  for w in check.violations[:20]]
-        if check.feasible:
-            tight = queries.tightest_window(check.windows)
-            if tight is not None:
-                bands = [charts.Band(tight.t1, tight.t2, "tightest", "tightest window")]
+        if check.feasible and check.tightest is not None:
+            tight = check.tightest
+            bands = [charts.Band(tight.t1, tight.t2, "tightest", "tightest window")]
         lanes = check.jobs[:GANTT_LANES]
         ids = {j.id for j in lanes}
         gantt = Markup(charts.gantt_svg(lanes, (x for x in check.pieces if x.job in ids), bands=bands,
                                         title="EDF schedule of the mission"))
-        worst = check.violations[0] if check.violations else queries.tightest_window(check.windows)
-        demand = Markup(charts.demand_svg(check.windows, highlight=check.violations[:20],
-                                          curve=charts.demand_curve(check.jobs, worst.t1) if worst else []))
+        worst = check.violations[0] if check.violations else check.tightest
+        curve = charts.demand_curve(check.jobs, worst.t1) if worst else []
+        demand = Markup(charts.demand_svg(check.windows, highlight=check.violations[:20] or
+                                          ([check.tightest] if check.tightest else []),
+                                          curve=charts.thin_staircase(curve, queries.STAIRCASE_STEPS_MAX)))
     return render(request, "repair.html", status_code=status, principal=p, text=text, error=error, check=check,
                   gantt=gantt, demand=demand, applied=applied)
 

@@ -151,3 +151,26 @@ def test_demand_curve_is_the_row_staircase() -> None:
     root = parse(charts.demand_svg(charts.critical_windows(PAPER_A), curve=curve))
     line = root.find(SVG + "polyline[@class='dbf']")
     assert line is not None and len((line.get("points") or "").split()) == 1 + 2 * len(curve)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(job_st, min_size=1, max_size=9))
+def test_tightest_from_margins_is_the_least_row_minimum(rows: list[tuple[int, int, int]]) -> None:
+    from app.gate import pdc
+    from app.gate.model import JobSet
+    from app.ui.queries import witness_tightest
+
+    jobs = [GanttJob(f"j{i}", D(r) / 4, D(c) / 4, D(r + dd) / 4) for i, (r, c, dd) in enumerate(rows)]
+    js = JobSet.from_tuples([(j.id, j.release, j.wcet, j.deadline) for j in jobs])
+    margins = [js.dec(m) for m in pdc.analyse(js).wcet_margin]
+    got = witness_tightest(jobs, margins)
+    best = min(charts.critical_windows(jobs), key=lambda w: (w.slack, w.t1, w.t2))
+    assert got is not None and (got.t1, got.t2, got.demand) == (best.t1, best.t2, best.demand)
+
+
+def test_thin_staircase_keeps_the_least_slack_step_and_the_end() -> None:
+    curve = [DemandWindow(D(0), D(i + 1), D(i) / 2) for i in range(5000)]
+    curve[1234] = DemandWindow(D(0), D(1235), D(1300))
+    thin = charts.thin_staircase(curve, 100)
+    assert len(thin) <= 102 and curve[1234] in thin and thin[-1] == curve[-1]
+    assert [w.t2 for w in thin] == sorted(w.t2 for w in thin)
