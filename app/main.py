@@ -14,12 +14,16 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import app as app_pkg
 from app.api import errors as api_errors
 from app.api.errors import error_response
-from app.api.routes import admissions, certificates, evidence, ledger, public, status  # ledger hook (issue 3)
+from app.api.routes import admissions, certificates, evidence, ledger, public, status
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
+from app.clock import SYSTEM, Clock
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
 from app.gate import smt
+from app.ledger.core import Ledger
 from app.metrics import Metrics
+from app.policy.worker import PolicyWorker
 
 log = logging.getLogger("veriros")
 
@@ -99,7 +103,8 @@ class RequestMetrics:
             self.metrics.latency.labels(scope["method"], name).observe(time.perf_counter() - started)
 
 
-def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> FastAPI:
+def create_app(settings: Settings | None = None, *, run_worker: bool = True, clock: Clock = SYSTEM) -> FastAPI:
+    """The ASGI app; the lifespan builds the engines, key store, ledger, lifecycle and (optionally) the worker."""
     settings = settings or get_settings()
     metrics = Metrics()
 
@@ -114,15 +119,13 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
         app.state.keystore = keystore
         smt.warm_up()
         extras: list[Any] = []
-        from app.ledger.service import StatusReader  # ledger hook (issue 3): fast status reads, closed on shutdown
-
-        app.state.status_reader = StatusReader(app.state.read_engine)
-        extras.append(app.state.status_reader)
-        if run_worker:  # ledger hook (issue 3): the policy worker (a lease keeps one active per database)
-            from app.policy.worker import PolicyWorker
-
-            app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine,
-                                            poll_s=settings.worker_poll_s).start()
+        app.state.ledger = Ledger(app.state.engine, app.state.read_engine, clock=clock)
+        extras.append(app.state.ledger)
+        app.state.lifecycle = Lifecycle(app.state.engine, app.state.read_engine, keystore, app.state.ledger,
+                                        settings, clock=clock)
+        if run_worker:  # the policy worker (a lease keeps one active per database)
+            app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
+                                            listeners=app.state.ledger.listeners).start()
             extras.append(app.state.worker)
         try:
             yield

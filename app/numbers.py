@@ -17,6 +17,7 @@ MAX_MAGNITUDE = Decimal(10) ** 12
 # Not in SPEC §1: without a bound a value like 1e-5000 (one significant digit) makes every scaled integer of
 # its job set thousands of digits long (memory and time grow with it). 40 places is far below any clock.
 MAX_DECIMAL_PLACES = 40
+_INT_LIMIT = 10**12
 
 
 class NumberError(ValueError):
@@ -44,19 +45,52 @@ def as_decimal(value: Any) -> Decimal:
     raise NumberError(f"must be a number, not {type(value).__name__}")
 
 
-def to_decimal(value: Any) -> Decimal:
-    """A checked request number (SPEC §1): finite, below 10^12, at most 18 significant digits."""
-    d = as_decimal(value)
+def check_range(d: Decimal) -> Decimal:
+    """`d` if finite and below 10^12 in magnitude (the limits every number we read or sign keeps)."""
     if not d.is_finite():
         raise NumberError("must be finite")
     if abs(d) >= MAX_MAGNITUDE:
         raise NumberError("must be below 10^12 in magnitude")
+    return d
+
+
+def check_input(d: Decimal) -> Decimal:
+    """`d` if it is a request number (SPEC §1): in range, at most 18 significant digits and 40 decimal places."""
+    check_range(d)
     digits = d.normalize(EXACT).as_tuple().digits if d != 0 else (0,)
     if len(digits) > MAX_SIGNIFICANT_DIGITS:
         raise NumberError(f"has more than {MAX_SIGNIFICANT_DIGITS} significant digits")
     if decimals_of(d) > MAX_DECIMAL_PLACES:
         raise NumberError(f"has more than {MAX_DECIMAL_PLACES} decimal places")
     return d
+
+
+def to_decimal(value: Any) -> Decimal:
+    """A checked request number (SPEC §1) from anything `as_decimal` takes."""
+    return check_input(as_decimal(value))
+
+
+def json_number(value: Any, *, request: bool = True) -> Decimal:
+    """A parsed JSON number (int or Decimal; never bool, text or float), checked.
+
+    `request=True` applies every SPEC §1 input limit (request bodies, evidence); `request=False` only the range,
+    for numbers the CA derived and signed itself (a verifier re-checks those exactly, whatever their length).
+    """
+    if type(value) is int:
+        if -_INT_LIMIT < value < _INT_LIMIT:
+            return Decimal(value)
+        raise NumberError("must be below 10^12 in magnitude")
+    if type(value) is not Decimal:
+        raise NumberError(f"must be a JSON number, not {type(value).__name__}")
+    return check_input(value) if request else check_range(value)
+
+
+def json_number_text(value: Any) -> tuple[Decimal | int, str]:
+    """A request JSON number and its canonical text (SPEC §1), with a fast path for small integers."""
+    if type(value) is int and -_INT_LIMIT < value < _INT_LIMIT:
+        return value, str(value)
+    d = json_number(value)
+    return d, canonical_text(d)
 
 
 def canonical_text(d: Decimal) -> str:

@@ -1,17 +1,15 @@
-"""POST /v1/repairs: hints for a job set without issuing anything (SPEC §4)."""
+"""Repairs without issuance (SPEC §4): verified hints for a job set."""
 
 from __future__ import annotations
 
-from typing import Any
-
-from app.admission import repairs_json, validate_jobs
-from app.api.schemas import RepairRequest
+from app.certificates.payload import validate_jobs
+from app.certificates.schemas import RepairRequest
 from app.config import Settings
 from app.gate import repair
+from app.gate.repair import RepairResult
 
 
-def repair_answer(req: RepairRequest, settings: Settings) -> dict[str, Any]:
+def repair_hints(req: RepairRequest, settings: Settings) -> RepairResult:
+    """Validate the job set and compute its repairs (nothing is stored)."""
     js = validate_jobs(req.jobs, settings.max_jobs)
-    result = repair.repair(js, max_hints=req.max_hints or settings.max_hints,
-                           max_iterations=settings.repair_iterations)
-    return repairs_json(result)
+    return repair.repair(js, max_hints=req.max_hints or settings.max_hints, max_iterations=settings.repair_iterations)

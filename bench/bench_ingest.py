@@ -1,7 +1,7 @@
 """Evidence ingestion, evidence -> status latency and status queries (SPEC §10), each next to a baseline.
 
 * ingestion: batches of 100 tuples, durable (WAL, synchronous=FULL, 202 only after COMMIT), over HTTP to a real
-  `veriros serve` from several robots at once, and in-process through the ledger service (no HTTP). Baseline:
+  `veriros serve` from several robots at once, and in-process through the ledger (no HTTP). Baseline:
   a bare SQLite loop inserting rows of the same size in transactions of 100 on the same disk, same run.
 * evidence -> status: background robots keep the ledger busy at a fixed tuples/s rate while a probe robot
   posts tuples that flip its certificate valid <-> degraded; latency = from the 202 to the first status
@@ -178,16 +178,13 @@ def http_ingest(srv: Server, fleet: httpx.Client, robots: int, batches_each: int
 
 
 def service_ingest(tmp: Path, batches: int) -> float:
-    """Tuples/s through app.ledger.service (validation, hashing, storage, commit) without HTTP."""
-    from sqlmodel import Session
-
-    from app import admission
-    from app.api.routes.common import gate_options
-    from app.api.schemas import AdmissionRequest
+    """Tuples/s through the ledger (validation, hashing, storage, commit) without HTTP."""
+    from app.certificates.schemas import AdmissionRequest
+    from app.certificates.service import Lifecycle
     from app.certs.keys import KeyStore
     from app.config import Settings
     from app.db import make_engine, upgrade
-    from app.ledger import service
+    from app.ledger.core import Ledger
 
     settings = Settings(data_dir=tmp)
     tmp.mkdir(parents=True, exist_ok=True)
@@ -195,15 +192,14 @@ def service_ingest(tmp: Path, batches: int) -> float:
     w, r = make_engine(settings.database_url), make_engine(settings.database_url, begin="DEFERRED")
     ks = KeyStore(tmp)
     ks.ensure()
-    with Session(w) as s:
-        ans = admission.admit(s, ks, AdmissionRequest.model_validate(mission("svc")), max_jobs=10,
-                              opts=gate_options(settings), ca_name="bench")
-    cert = jsonio.loads(jsonio.dumps(ans.body))["certificate"]
+    ledger = Ledger(w, r)
+    out = Lifecycle(w, r, ks, ledger, settings).admit(AdmissionRequest.model_validate(mission("svc")))
+    cert = jsonio.loads(jsonio.dumps(out.document))["certificate"]
     payloads = [jsonio.loads(body([timing_tuple(cert, b * BATCH + j, 5) for j in range(BATCH)]))
                 for b in range(batches)]
     t0 = time.perf_counter()
     for p in payloads:
-        service.post_evidence(w, r, cert["id"], "robot", "svc", p)
+        ledger.post_evidence(cert["id"], "robot", "svc", p)
     dt = time.perf_counter() - t0
     w.dispose()
     r.dispose()

@@ -12,9 +12,11 @@ from starlette.responses import Response
 
 from app import jsonio
 from app.auth import Principal, authenticate
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
 from app.config import Settings
 from app.errors import InvalidInput, Unauthenticated, VerirosError
+from app.ledger.core import Ledger
 
 
 class DecimalRequest(Request):
@@ -77,6 +79,16 @@ def get_keystore(request: Request) -> KeyStore:
     return ks
 
 
+def get_lifecycle(request: Request) -> Lifecycle:
+    lifecycle: Lifecycle = request.app.state.lifecycle
+    return lifecycle
+
+
+def get_ledger(request: Request) -> Ledger:
+    ledger: Ledger = request.app.state.ledger
+    return ledger
+
+
 def get_session(request: Request) -> Iterator[Session]:
     """A session on the write engine (transactions start with BEGIN IMMEDIATE)."""
     with Session(request.app.state.engine, expire_on_commit=False) as s:
@@ -108,6 +120,8 @@ ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 KeyStoreDep = Annotated[KeyStore, Depends(get_keystore)]
+LifecycleDep = Annotated[Lifecycle, Depends(get_lifecycle)]
+LedgerDep = Annotated[Ledger, Depends(get_ledger)]
 
 __all__ = ["DecimalRoute", "InvalidInput", "SessionDep", "ReadSessionDep", "PrincipalDep", "SettingsDep",
-           "KeyStoreDep", "UnsupportedMediaType"]
+           "KeyStoreDep", "LifecycleDep", "LedgerDep", "UnsupportedMediaType"]

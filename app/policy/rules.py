@@ -68,6 +68,9 @@ DEFAULT_POLICY: Mapping[str, Any] = {
 Z2_DIGITS = 40
 # Confidence 1 - 1e-12 is far beyond any use; below it z costs ever more digits to compute (and floats underflow).
 MIN_GAMMA = Decimal("1e-12")
+# A policy period longer than any certificate's validity (at most ten years) could never elapse.
+MAX_VALIDITY_S = 10 * 365 * 86400
+MAX_PERIOD_S = MAX_VALIDITY_S
 # Wide enough that adding, subtracting or multiplying two SPEC §1 decimals (<= 18 digits, < 1e12) never rounds.
 _EXACT = Context(prec=400)
 
@@ -283,38 +286,53 @@ def _check_alpha(alpha: Decimal) -> None:
         raise PolicyError("alpha must be in (0, 1]", field="alpha")
 
 
-def resolve_policy(given: Mapping[str, Any]) -> dict[str, Any]:
-    """SPEC §8's defaults merged field by field under `given`, validated; numbers as Decimal/int."""
+def resolve_policy(given: Mapping[str, Any], where: str = "") -> dict[str, Any]:
+    """SPEC §8's defaults merged field by field under `given`, validated; numbers as Decimal/int.
+
+    The one resolver: admissions (with `where="policy"`, so errors name `policy.<field>`) and the worker's
+    reading of a signed payload apply the same rules, so a certificate is judged by the policy it was issued with.
+    """
+    def name(f: str) -> str:
+        return f"{where}.{f}" if where else f
+
+    def bad(f: str, msg: str) -> PolicyError:
+        return PolicyError(f"{name(f)} {msg}", field=name(f))
+
     unknown = set(given) - set(DEFAULT_POLICY)
     if unknown:
-        raise PolicyError(f"unknown policy field(s): {', '.join(sorted(unknown))}", field="policy")
+        raise PolicyError(f"unknown policy field(s): {', '.join(sorted(unknown))}", field=where or "policy")
     merged = {**DEFAULT_POLICY, **{k: v for k, v in given.items() if v is not None or k in
                                    ("min_trials", "stale_after_s")}}
     out: dict[str, Any] = {}
-    out["alpha"] = _dec(merged["alpha"], "alpha")
-    _check_alpha(out["alpha"])
+    out["alpha"] = _dec(merged["alpha"], name("alpha"))
+    if not 0 < out["alpha"] <= 1:
+        raise bad("alpha", f"must be in (0, 1] (got {out['alpha']})")
     k = merged["k"]
     if isinstance(k, bool) or not isinstance(k, (int, Decimal)) or int(k) != k or int(k) < 1:
-        raise PolicyError("k must be an integer >= 1", field="k")
+        raise bad("k", "must be an integer >= 1")
     out["k"] = int(k)
-    out["delta_rev_s"] = _dec(merged["delta_rev_s"], "delta_rev_s")
-    if out["delta_rev_s"] < 0:
-        raise PolicyError("delta_rev_s must be >= 0", field="delta_rev_s")
-    out["gamma"] = _dec(merged["gamma"], "gamma")
-    if not (MIN_GAMMA <= out["gamma"] < 1):
-        raise PolicyError(f"gamma must be in [{MIN_GAMMA}, 1)", field="gamma")
+    out["delta_rev_s"] = _dec(merged["delta_rev_s"], name("delta_rev_s"))
+    if out["delta_rev_s"] <= 0:
+        raise bad("delta_rev_s", "must be > 0")
+    if out["delta_rev_s"] > MAX_PERIOD_S:
+        raise bad("delta_rev_s", f"must be at most {MAX_PERIOD_S}")
+    out["gamma"] = _dec(merged["gamma"], name("gamma"))
+    if not 0 < out["gamma"] < 1:
+        raise bad("gamma", f"must be in (0, 1) (got {out['gamma']})")
+    if out["gamma"] < MIN_GAMMA:
+        raise bad("gamma", f"must be at least {MIN_GAMMA} (got {out['gamma']})")
     if merged["prob_test"] not in PROB_TESTS:
-        raise PolicyError("prob_test must be 'significant' or 'conservative'", field="prob_test")
+        raise bad("prob_test", "must be 'significant' or 'conservative'")
     out["prob_test"] = merged["prob_test"]
     mt = merged["min_trials"]
     if mt is not None and (isinstance(mt, bool) or not isinstance(mt, (int, Decimal)) or int(mt) != mt
                            or int(mt) < 1):
-        raise PolicyError("min_trials must be null or an integer >= 1", field="min_trials")
+        raise bad("min_trials", "must be null or an integer >= 1")
     out["min_trials"] = None if mt is None else int(mt)
     sa = merged["stale_after_s"]
-    out["stale_after_s"] = None if sa is None else _dec(sa, "stale_after_s")
-    if out["stale_after_s"] is not None and out["stale_after_s"] <= 0:
-        raise PolicyError("stale_after_s must be null or > 0", field="stale_after_s")
+    out["stale_after_s"] = None if sa is None else _dec(sa, name("stale_after_s"))
+    if out["stale_after_s"] is not None and not 0 < out["stale_after_s"] <= MAX_PERIOD_S:
+        raise bad("stale_after_s", f"must be in (0, {MAX_PERIOD_S}]")
     return out
 
 

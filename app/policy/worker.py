@@ -34,9 +34,12 @@ from decimal import Decimal
 from sqlalchemy.engine import Connection, Engine
 
 from app.ledger import repository as repo
-from app.ledger import service
+from app.ledger.facts import CertMeta, cert_metas
 from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
+from app.ledger.ingest import KIND_EVIDENCE, AppendListeners
 from app.ledger.models import StoredStatus
+from app.ledger.status import state_text
+from app.ledger.transitions import apply_transitions
 from app.policy import rules
 from app.policy.rules import Observation, Transition
 
@@ -70,8 +73,9 @@ class PolicyWorker:
 
     def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
                  lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time, listeners: AppendListeners | None = None) -> None:
         self.engine = engine
+        self.listeners = listeners if listeners is not None else AppendListeners()
         self.read_engine = read_engine or engine
         self.poll_s = poll_s
         self.lease_s = lease_s
@@ -90,7 +94,7 @@ class PolicyWorker:
     # ------------------------------------------------------------------------------------------------ lifecycle
 
     def start(self) -> "PolicyWorker":
-        self._unregister = service.on_ledger_append(self.notify)
+        self._unregister = self.listeners.add(self.notify)
         self._thread = threading.Thread(target=self._loop, name="veriros-policy-worker", daemon=True)
         self._thread.start()
         return self
@@ -120,7 +124,7 @@ class PolicyWorker:
 
     def run_forever(self) -> None:
         """Run in the calling thread until `stop` (from a signal handler) is called."""
-        self._unregister = service.on_ledger_append(self.notify)
+        self._unregister = self.listeners.add(self.notify)
         self._loop()
 
     def _loop(self) -> None:
@@ -192,9 +196,9 @@ class PolicyWorker:
             entries = repo.read_range(rc, cursor + 1, self.batch)
             if not entries:
                 return PassResult()
-            cert_ids = {e.certificate_id for e in entries if e.kind == service.KIND_EVIDENCE and e.certificate_id}
+            cert_ids = {e.certificate_id for e in entries if e.kind == KIND_EVIDENCE and e.certificate_id}
             stored = repo.load_statuses(rc, sorted(cert_ids))
-            metas = service.cert_metas(rc, cert_ids)
+            metas = cert_metas(rc, cert_ids)
             rc.rollback()
         states: dict[str, rules.CertState] = {}
         for cid in cert_ids:
@@ -203,7 +207,7 @@ class PolicyWorker:
                            else rules.initial_state(metas[cid].issued_at))
         pending: dict[str, list[Transition]] = {cid: [] for cid in cert_ids}
         for e in entries:
-            if e.kind != service.KIND_EVIDENCE or e.certificate_id is None:
+            if e.kind != KIND_EVIDENCE or e.certificate_id is None:
                 continue
             meta = metas[e.certificate_id]
             obs = observation(e, with_time=meta.policy.stale_after_s is not None)
@@ -216,13 +220,13 @@ class PolicyWorker:
             with wc.begin():
                 self._fence(wc, cursor)
                 before = repo.head(wc).seq
-                recorded_at = format_recorded_at(datetime.now(timezone.utc))
+                recorded_at = format_recorded_at(datetime.fromtimestamp(self.clock(), timezone.utc))
                 updates: list[tuple[StoredStatus, int, str | None]] = []
                 for cid in sorted(cert_ids):
                     old = stored.get(cid)
                     if old is None:
                         old = self._insert_missing(wc, cid, metas[cid], entries[0])
-                    row, stale_at = service.apply_transitions(wc, old, metas[cid].policy, states[cid], pending[cid],
+                    row, stale_at = apply_transitions(wc, old, metas[cid].policy, states[cid], pending[cid],
                                                               recorded_at)
                     updates.append((row, old.version, stale_at))
                 if not repo.update_statuses(wc, updates):
@@ -242,21 +246,21 @@ class PolicyWorker:
         if repo.worker_cursor(wc)[0] != cursor:
             raise _Retry()
 
-    def _insert_missing(self, wc: Connection, cid: str, meta: service.CertMeta, at: LedgerEntry) -> StoredStatus:
+    def _insert_missing(self, wc: Connection, cid: str, meta: CertMeta, at: LedgerEntry) -> StoredStatus:
         """A certificate without a status row (issued before the ledger existed): start it as valid."""
         s = StoredStatus(cid, rules.VALID, None, None, at.recorded_at, at.seq,
-                         service.state_text(rules.initial_state(meta.issued_at)), 0)
+                         state_text(rules.initial_state(meta.issued_at)), 0)
         repo.insert_status(wc, s, None)
         return s
 
     def _timer_pass(self) -> int:
-        now = datetime.now(timezone.utc)
+        now = datetime.fromtimestamp(self.clock(), timezone.utc)
         with self.read_engine.connect() as rc:
             due = repo.due_stale(rc, format_recorded_at(now), 500)
             if not due:
                 return 0
             cursor = repo.worker_cursor(rc)[0]
-            metas = service.cert_metas(rc, {d.certificate_id for d in due})
+            metas = cert_metas(rc, {d.certificate_id for d in due})
             rc.rollback()
         n = 0
         with self.engine.connect() as wc:
@@ -272,7 +276,7 @@ class PolicyWorker:
                     meta = metas[old.certificate_id]
                     state = rules.state_from_json(json.loads(old.state_json))
                     state, tr = rules.check_stale(meta.policy, state, now)
-                    row, stale_at = service.apply_transitions(wc, old, meta.policy, state, [tr] if tr else [],
+                    row, stale_at = apply_transitions(wc, old, meta.policy, state, [tr] if tr else [],
                                                               recorded_at)
                     updates.append((row, old.version, stale_at))
                     n += tr is not None

@@ -20,7 +20,7 @@ from sqlalchemy.engine import Engine
 from app.cli import main as cli_main
 from app.db import make_engine, upgrade
 from app.errors import Conflict, InvalidInput
-from app.ledger import hashing, repository, service
+from app.ledger import evidence, facts, hashing, repository
 from app.ledger.hashing import (
     GENESIS_HASH,
     CanonicalError,
@@ -149,13 +149,13 @@ def test_verify_names_the_first_bad_seq() -> None:
 # ---------------------------------------------------------------------------------------------------- evidence bodies
 
 
-def _meta(kinds: dict[str, str], jobs: dict[str, frozenset[str]] | None = None) -> service.CertMeta:
+def _meta(kinds: dict[str, str], jobs: dict[str, frozenset[str]] | None = None) -> facts.CertMeta:
     when = datetime(2025, 1, 1, tzinfo=timezone.utc)
     payload = {"properties": {"timing": [{"id": k, "kind": v, "min_slack": D(1)} for k, v in kinds.items()
                                          if v != "probabilistic"],
                               "probabilistic": [{"id": k, "bound": D("0.05")} for k, v in kinds.items()
                                                 if v == "probabilistic"]}, "policy": {}, "bindings": {}}
-    return service.CertMeta("cert_x", "r1", "sha256:" + "a" * 64, None, when, when,
+    return facts.CertMeta("cert_x", "r1", "sha256:" + "a" * 64, None, when, when,
                             CertificatePolicy.from_payload(payload), kinds, jobs or {})
 
 
@@ -189,7 +189,7 @@ def posted_tuples(draw: Any) -> dict[str, Any]:
 @given(tup=posted_tuples())
 def test_prepared_body_is_the_canonical_json_of_the_exact_tuple(tup: dict[str, Any]) -> None:
     try:
-        prepared = service.prepare_tuple(META, tup, "tuples[0]")
+        prepared = evidence.prepare_tuple(META, tup, "tuples[0]")
     except InvalidInput as exc:  # only the documented refusals: lone surrogates in strings
         assert "surrogate" in exc.message or "string" in exc.message
         return
@@ -201,7 +201,7 @@ def test_prepared_body_is_the_canonical_json_of_the_exact_tuple(tup: dict[str, A
         doc["diag"] = diag_value(doc["diag"])
     assert prepared.body_text == canonical_body(doc)
     assert prepared.robot_seq == tup["seq"]
-    back = json.loads(service.evidence_line(prepared.body_text, 5, T))
+    back = json.loads(evidence.evidence_line(prepared.body_text, 5, T))
     assert back["ledger_seq"] == 5 and back["received_at"] == T and back["seq"] == tup["seq"]
 
 
@@ -226,25 +226,25 @@ def _tuple(**kw: Any) -> dict[str, Any]:
 ])
 def test_malformed_tuples_are_422_naming_the_field(tup: dict[str, Any], field: str) -> None:
     with pytest.raises(InvalidInput) as info:
-        service.prepare_tuple(META, tup, "tuples[0]")
+        evidence.prepare_tuple(META, tup, "tuples[0]")
     assert info.value.field is not None and info.value.field.startswith(f"tuples[0].{field}")
 
 
 def test_foreign_pta_hash_is_a_conflict() -> None:
     with pytest.raises(Conflict, match="PTA"):
-        service.prepare_tuple(META, _tuple(pta_hash="sha256:" + "b" * 64), "tuples[0]")
+        evidence.prepare_tuple(META, _tuple(pta_hash="sha256:" + "b" * 64), "tuples[0]")
 
 
 def test_request_shape() -> None:
     with pytest.raises(InvalidInput, match="1 to 1000"):
-        service.prepare_evidence(META, {"tuples": []})
+        evidence.prepare_evidence(META, {"tuples": []})
     with pytest.raises(InvalidInput, match="1 to 1000"):
-        service.prepare_evidence(META, {"tuples": [_tuple(seq=i) for i in range(1001)]})
+        evidence.prepare_evidence(META, {"tuples": [_tuple(seq=i) for i in range(1001)]})
     with pytest.raises(InvalidInput, match="unknown"):
-        service.prepare_evidence(META, {"tuples": [_tuple()], "more": 1})
+        evidence.prepare_evidence(META, {"tuples": [_tuple()], "more": 1})
     with pytest.raises(InvalidInput, match="object"):
-        service.prepare_evidence(META, [_tuple()])
-    assert len(service.prepare_evidence(META, {"tuples": [_tuple(seq=i) for i in range(1000)]})) == 1000
+        evidence.prepare_evidence(META, [_tuple()])
+    assert len(evidence.prepare_evidence(META, {"tuples": [_tuple(seq=i) for i in range(1000)]})) == 1000
 
 
 # ---------------------------------------------------------------------------------------------------- SQLite

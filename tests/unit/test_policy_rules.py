@@ -260,7 +260,8 @@ def test_a_failing_run_spanning_delta_rev_s_revokes_before_k() -> None:
     p = timing_policy(k=10, delta="5.0")
     got = statuses(p, [tobs(1, "0", t="10"), tobs(2, "0", t="14.9"), tobs(3, "0", t="15")])
     assert got == [DEGRADED, DEGRADED, REVOKED]
-    assert statuses(timing_policy(k=10, delta="0"), [tobs(1, "0")]) == [REVOKED]
+    with pytest.raises(PolicyError, match="delta_rev_s"):  # admissions never issue a zero span (one resolver)
+        timing_policy(k=10, delta="0")
 
 
 def test_recovery_after_k_consecutive_ok_observations() -> None:
@@ -429,7 +430,8 @@ def test_policy_defaults_and_validation() -> None:
     for bad, field in [({"k": 0}, "k"), ({"k": 1.5}, "k"), ({"alpha": 0}, "alpha"), ({"alpha": D("1.1")}, "alpha"),
                        ({"gamma": 1}, "gamma"), ({"prob_test": "bayes"}, "prob_test"),
                        ({"min_trials": 0}, "min_trials"), ({"stale_after_s": 0}, "stale_after_s"),
-                       ({"delta_rev_s": -1}, "delta_rev_s"), ({"colour": 1}, "policy")]:
+                       ({"delta_rev_s": -1}, "delta_rev_s"), ({"delta_rev_s": 0}, "delta_rev_s"),
+                       ({"delta_rev_s": 10 * 365 * 86400 + 1}, "delta_rev_s"), ({"colour": 1}, "policy")]:
         with pytest.raises(PolicyError, match=field if field != "policy" else "unknown") as info:
             resolve_policy(bad)
         assert info.value.field == field and isinstance(info.value, InvalidInput)

@@ -10,14 +10,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlmodel import Session
 
-from app import admission, jsonio
-from app.api.schemas import AdmissionRequest
+from app import jsonio
+from app.certificates.schemas import AdmissionRequest
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
+from app.config import Settings
 from app.db import make_engine, upgrade
-from app.gate.service import GateOptions
-from app.ledger import repository, service
+from app.ledger import repository
+from app.ledger.core import Ledger
+from app.ledger.status import read_status
 from app.policy.worker import PolicyWorker
 
 D = Decimal
@@ -33,26 +35,27 @@ class Env:
         self.read = make_engine(self.url, begin="DEFERRED")
         self.keystore = KeyStore(path)
         self.keystore.ensure()
+        self.ledger = Ledger(self.engine, self.read)
+        self.lifecycle = Lifecycle(self.engine, self.read, self.keystore, self.ledger,
+                                   Settings(data_dir=path, ca_name="test", max_jobs=10))
 
     def admit(self, robot: str, **extra: Any) -> dict[str, Any]:
         req = {"robot_id": robot, "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], **extra}
-        with Session(self.engine) as s:
-            ans = admission.admit(s, self.keystore, AdmissionRequest.model_validate(req), max_jobs=10,
-                                  opts=GateOptions(), ca_name="test")
-        assert ans.status_code == 201
-        cert: dict[str, Any] = jsonio.loads(jsonio.dumps(ans.body))["certificate"]
+        out = self.lifecycle.admit(AdmissionRequest.model_validate(req))
+        assert out.decision == "admitted"
+        cert: dict[str, Any] = jsonio.loads(jsonio.dumps(out.document))["certificate"]
         return cert
 
     def post(self, cert: dict[str, Any], tuples: list[dict[str, Any]]) -> Any:
         pta = cert["payload"]["pta"]["hash"]
         cfg = cert["payload"]["bindings"]["config_sha256"]
         full = [{"pta_hash": pta, "config_sha256": cfg, **t} for t in tuples]
-        return service.post_evidence(self.engine, self.read, cert["id"], "robot", cert["payload"]["sub"],
-                                     jsonio.loads(jsonio.dumps({"tuples": full})))
+        return self.ledger.post_evidence(cert["id"], "robot", cert["payload"]["sub"],
+                                         jsonio.loads(jsonio.dumps({"tuples": full})))
 
     def status(self, cert: dict[str, Any]) -> Any:
         with self.read.connect() as conn:
-            return service.read_status(conn, cert["id"])
+            return read_status(conn, cert["id"])
 
     def worker(self, **kw: Any) -> PolicyWorker:
         return PolicyWorker(self.engine, self.read, **kw)
@@ -227,8 +230,7 @@ def test_a_manual_revocation_during_a_pass_wins(env: Env, monkeypatch: pytest.Mo
         out = real(conn, ids)
         if not fired["done"]:
             fired["done"] = True
-            with Session(env.engine) as s:
-                assert service.revoke_certificate(s, cert["id"])
+            assert env.lifecycle.revoke(cert["id"])
         return out
 
     monkeypatch.setattr(repository, "load_statuses", load_then_revoke)
@@ -271,10 +273,8 @@ def test_a_silent_robot_turns_stale_while_others_keep_the_worker_busy(env: Env) 
 
 def test_revoked_certificate_keeps_storing_evidence(env: Env) -> None:
     cert = env.admit("r1")
-    with Session(env.engine) as s:
-        assert service.revoke_certificate(s, cert["id"])
-    with Session(env.engine) as s:
-        assert not service.revoke_certificate(s, cert["id"])  # already revoked: keeps its reason
+    assert env.lifecycle.revoke(cert["id"])
+    assert not env.lifecycle.revoke(cert["id"])  # already revoked: keeps its reason
     res = env.post(cert, [timing(1, "0"), timing(2, "0"), timing(3, "0")])
     assert res.accepted == 3
     env.worker().drain()

@@ -7,12 +7,12 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from starlette.responses import PlainTextResponse, Response
 
-from app import admission
-from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep
+from app.api.deps import DecimalRoute, LifecycleDep, PrincipalDep
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, NOT_FOUND
 from app.api.schemas import CertificateListResponse, CertificateOut
 from app.auth import require
+from app.certificates.payload import certificate_document
 from app.errors import Forbidden
 
 router = APIRouter(route_class=DecimalRoute, tags=["certificates"])
@@ -21,7 +21,7 @@ StatusFilter = Annotated[str | None, Query(pattern="^(valid|degraded|revoked|exp
 
 
 @router.get("/v1/certificates", response_model=CertificateListResponse, responses=ERRORS)
-def list_certificates(session: ReadSessionDep, principal: PrincipalDep,
+def list_certificates(lifecycle: LifecycleDep, principal: PrincipalDep,
                       robot_id: Annotated[str | None, Query(max_length=128)] = None,
                       mission_id: Annotated[str | None, Query(max_length=256)] = None,
                       status: StatusFilter = None,
@@ -29,30 +29,30 @@ def list_certificates(session: ReadSessionDep, principal: PrincipalDep,
                       cursor: Annotated[str | None, Query(max_length=64)] = None) -> Response:
     """Certificates in issue order, filtered; follow `next_cursor` for the next page."""
     require(principal, "fleet", "auditor")
-    rows, next_cursor = admission.list_certificates(session, robot_id=robot_id, mission_id=mission_id,
-                                                    status=status, limit=limit, cursor=cursor)
-    return JSONResponse({"certificates": [admission.certificate_json(r, st) for r, st in rows],
+    rows, next_cursor = lifecycle.list(robot_id=robot_id, mission_id=mission_id, status=status, limit=limit,
+                                       cursor=cursor)
+    return JSONResponse({"certificates": [certificate_document(r, st) for r, st in rows],
                          "next_cursor": next_cursor})
 
 
 @router.get("/v1/certificates/{cert_id}", response_model=CertificateOut, responses={**NOT_FOUND, **ERRORS})
-def get_certificate(cert_id: str, session: ReadSessionDep, principal: PrincipalDep) -> Response:
+def get_certificate(cert_id: str, lifecycle: LifecycleDep, principal: PrincipalDep) -> Response:
     """One certificate with its current status (fleet, auditor, or the robot it names)."""
-    row = admission.get_certificate(session, cert_id)
+    row = lifecycle.get(cert_id)
     if principal.role == "robot":
         if principal.robot_id != row.robot_id:
             raise Forbidden("this certificate belongs to another robot")
     else:
         require(principal, "fleet", "auditor")
-    return JSONResponse(admission.certificate_json(row, admission.certificate_status(session, row)))
+    return JSONResponse(certificate_document(row, lifecycle.status(cert_id).status))
 
 
 @router.get("/v1/certificates/{cert_id}/smt", response_model=None,
             responses={200: {"description": "the SMT-LIB2 script",
                              "content": {"text/plain": {"schema": {"type": "string"}}}},
                        **NOT_FOUND, **ERRORS})
-def get_smt(cert_id: str, session: ReadSessionDep, principal: PrincipalDep) -> Response:
+def get_smt(cert_id: str, lifecycle: LifecycleDep, principal: PrincipalDep) -> Response:
     """The exact SMT-LIB2 script Z3 answered for this certificate; its SHA-256 is in the provenance."""
     require(principal, "fleet", "auditor")
-    row = admission.get_certificate(session, cert_id)
+    row = lifecycle.get(cert_id)
     return PlainTextResponse(row.smt_script, media_type="text/plain; charset=utf-8")

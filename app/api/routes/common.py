@@ -1,10 +1,14 @@
-"""Shared route bits: the documented error answers and settings → gate options."""
+"""Shared route bits: the documented error answers, settings → gate options, admission outcomes → HTTP."""
 
 from __future__ import annotations
 
 from typing import Any
 
+from starlette.responses import Response
+
+from app.api.responses import JSONResponse
 from app.api.schemas import ErrorResponse
+from app.certificates.service import ADMITTED, AdmissionOutcome
 from app.config import Settings
 from app.gate.service import GateOptions
 
@@ -24,3 +28,11 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "des
 def gate_options(settings: Settings) -> GateOptions:
     return GateOptions(timeout_ms=settings.smt_timeout_ms, seed=settings.smt_seed, max_hints=settings.max_hints,
                        repair_iterations=settings.repair_iterations)
+
+
+def admission_response(outcome: AdmissionOutcome) -> Response:
+    """An admission or recertification outcome as HTTP: 201 with Location when admitted, else 200 (SPEC §8)."""
+    if outcome.decision == ADMITTED and outcome.certificate_id is not None:
+        return JSONResponse(outcome.document, status_code=201,
+                            headers={"Location": f"/v1/certificates/{outcome.certificate_id}"})
+    return JSONResponse(outcome.document, status_code=200)

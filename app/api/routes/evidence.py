@@ -6,15 +6,18 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Request
 from pydantic import BaseModel, Field
+from sqlmodel import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response, StreamingResponse
 
-from app.api.deps import DecimalRoute, PrincipalDep, ReadSessionDep, bearer
+from app.api.deps import DecimalRoute, LedgerDep, PrincipalDep, bearer
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, NOT_FOUND
 from app.api.schemas import ErrorResponse
-from app.auth import require
-from app.ledger import service
+from app.auth import authenticate, require
+from app.ledger.core import Ledger
+from app.ledger.evidence import evidence_lines
+from app.ledger.models import IngestResult
 
 router = APIRouter(route_class=DecimalRoute, tags=["evidence"])
 
@@ -68,15 +71,22 @@ async def post_evidence(cert_id: str, body: Annotated[Any, Body(include_in_schem
     instead of one per dependency, which is most of what a request costs besides the work itself.
     """
     token = bearer(request)
-    result = await run_in_threadpool(service.post_evidence_as, request.app.state, token, cert_id, body)
+    result = await run_in_threadpool(_post_as, request.app.state.ledger, token, cert_id, body)
     return JSONResponse(result.to_dict(), status_code=202)
+
+
+def _post_as(ledger: Ledger, token: str | None, cert_id: str, body: Any) -> IngestResult:
+    """Authenticate the bearer token (unknown or revoked tokens are refused), then post the evidence."""
+    with Session(ledger.read_engine) as s:
+        principal = authenticate(s, token)
+    return ledger.post_evidence(cert_id, principal.role, principal.robot_id, body)
 
 
 @router.get("/v1/certificates/{cert_id}/evidence", response_class=StreamingResponse,
             responses={200: {"content": {"application/x-ndjson": {}}}, **NOT_FOUND, **ERRORS})
-def get_evidence(cert_id: str, request: Request, read_session: ReadSessionDep, principal: PrincipalDep) -> Response:
+def get_evidence(cert_id: str, ledger: LedgerDep, principal: PrincipalDep) -> Response:
     """The certificate's evidence in ledger order, one JSON line per tuple (+ ledger_seq, received_at)."""
     require(principal, "fleet", "auditor")
-    service.cert_meta(read_session.connection(), cert_id)
-    return StreamingResponse(service.evidence_lines(request.app.state.read_engine, cert_id),
+    ledger.facts(cert_id)  # NotFound before the stream starts
+    return StreamingResponse(evidence_lines(ledger.read_engine, cert_id),
                              media_type="application/x-ndjson")

@@ -12,7 +12,7 @@ from app.api.deps import DecimalRoute, KeyStoreDep, PrincipalDep, ReadSessionDep
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS
 from app.auth import require
-from app.ledger import service
+from app.ledger.documents import entry_lines, head_document, verify_ledger
 
 router = APIRouter(route_class=DecimalRoute, tags=["ledger"])
 
@@ -34,14 +34,14 @@ class LedgerVerifyOut(BaseModel):
 def get_head(session: ReadSessionDep, principal: PrincipalDep, keystore: KeyStoreDep) -> Response:
     """The last entry's seq and hash, signed (typ veriros-ledger-head+jwt)."""
     require(principal, "auditor")
-    return JSONResponse(service.head_document(session.connection(), keystore))
+    return JSONResponse(head_document(session.connection(), keystore))
 
 
 @router.get("/v1/ledger/verify", response_model=LedgerVerifyOut, responses=ERRORS)
 def get_verify(session: ReadSessionDep, principal: PrincipalDep) -> Response:
     """Recompute the whole chain from the stored rows; `first_bad_seq` names the first entry that fails."""
     require(principal, "auditor")
-    return JSONResponse(service.verify_ledger(session.connection()).to_dict())
+    return JSONResponse(verify_ledger(session.connection()).to_dict())
 
 
 @router.get("/v1/ledger/entries", response_class=StreamingResponse,
@@ -51,5 +51,5 @@ def get_entries(request: Request, principal: PrincipalDep,
                 limit: Annotated[int, Query(ge=1, le=100000)] = 1000) -> Response:
     """Entries with their hashes, one JSON line each, from seq `from`: an auditor re-checks the chain."""
     require(principal, "auditor")
-    return StreamingResponse(service.entry_lines(request.app.state.read_engine, from_seq, limit),
+    return StreamingResponse(entry_lines(request.app.state.read_engine, from_seq, limit),
                              media_type="application/x-ndjson")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
@@ -15,18 +14,20 @@ from app import jsonio
 from app.api.deps import (
     DecimalRoute,
     KeyStoreDep,
+    LifecycleDep,
     PrincipalDep,
     ReadSessionDep,
-    SessionDep,
     SettingsDep,
     UnsupportedMediaType,
 )
 from app.api.responses import JSONResponse
-from app.api.routes.common import ERRORS, gate_options
-from app.api.schemas import AdmittedResponse, ErrorResponse, RecertifyRequest, RejectedResponse
+from app.api.routes.common import ERRORS, admission_response
+from app.api.schemas import AdmittedResponse, ErrorResponse, RejectedResponse
 from app.auth import require
+from app.certificates.schemas import RecertifyRequest
+from app.certificates.service import Lifecycle
 from app.errors import InvalidInput
-from app.ledger import service
+from app.ledger.documents import revocation_document
 
 router = APIRouter(route_class=DecimalRoute, tags=["status"])
 MAX_SEQ = 2**63 - 1  # SQLite INTEGER range
@@ -68,10 +69,10 @@ class RevokeIn(BaseModel):
 async def get_status(cert_id: str, request: Request) -> Response:
     """The certificate's signed status (OCSP-style); not to be trusted past `next_update`. No token needed.
 
-    Served on the event loop from one long-lived read connection (see `service.StatusReader`).
+    Served on the event loop from one long-lived read connection (see `app.ledger.status.StatusReader`).
     """
-    state = request.app.state
-    doc = service.status_answer(state, cert_id)
+    lifecycle: Lifecycle = request.app.state.lifecycle
+    doc = lifecycle.signed_status(cert_id)
     return JSONResponse(doc, headers={"Cache-Control": "no-cache"})
 
 
@@ -80,7 +81,7 @@ def get_revocations(session: ReadSessionDep, keystore: KeyStoreDep, settings: Se
                     since: Annotated[int, Query(ge=0, le=MAX_SEQ, description="ledger seq; revocations after it")] = 0,
                     limit: Annotated[int, Query(ge=1, le=10000)] = 1000) -> Response:
     """Signed list of revocations after ledger seq `since`, oldest first; continue with `next_since`."""
-    return JSONResponse(service.revocation_document(session.connection(), since, limit, keystore,
+    return JSONResponse(revocation_document(session.connection(), since, limit, keystore,
                                                     settings.status_ttl_s))
 
 
@@ -104,16 +105,14 @@ RECERTIFY_BODY = {"requestBody": {"required": False, "content": {"application/js
 
 @router.post("/v1/certificates/{cert_id}/revoke", response_model=StatusOut, openapi_extra=REVOKE_BODY,
              responses={**NOT_FOUND, **ERRORS})
-async def post_revoke(cert_id: str, request: Request, session: SessionDep, read_session: ReadSessionDep,
-                      principal: PrincipalDep, keystore: KeyStoreDep, settings: SettingsDep) -> Response:
+async def post_revoke(cert_id: str, request: Request, principal: PrincipalDep, lifecycle: LifecycleDep) -> Response:
     """Revoke by hand (reason `manual`); a revoked certificate keeps its reason. Answers the signed status.
 
     The body is optional: nothing, `{}` or `{"comment": "..."}` (recorded in the ledger entry).
     """
     require(principal, "fleet")
     comment = _comment(await _optional_json(request))
-    doc = await run_in_threadpool(service.manual_revoke, read_session, session, cert_id, comment, keystore,
-                                  settings.status_ttl_s)
+    doc = await run_in_threadpool(lifecycle.revoke_and_sign, cert_id, comment)
     return JSONResponse(doc)
 
 
@@ -137,8 +136,8 @@ def _comment(body: Any) -> str | None:
              openapi_extra=RECERTIFY_BODY,
              responses={200: {"model": RejectedResponse, "description": "Rejected: UNSAT core and repair hints"},
                         409: {"model": ErrorResponse, "description": "already superseded"}, **NOT_FOUND, **ERRORS})
-async def post_recertify(cert_id: str, request: Request, session: SessionDep, read_session: ReadSessionDep,
-                         principal: PrincipalDep, settings: SettingsDep, keystore: KeyStoreDep) -> Response:
+async def post_recertify(cert_id: str, request: Request, principal: PrincipalDep,
+                         lifecycle: LifecycleDep) -> Response:
     """Submit the old job set (empty body) or a new one to the gate; if admitted the new certificate
     `supersedes` the old one, which is revoked with reason `superseded` unless it was revoked already."""
     require(principal, "fleet")
@@ -147,8 +146,5 @@ async def post_recertify(cert_id: str, request: Request, session: SessionDep, re
         overrides = {} if raw is None else RecertifyRequest.model_validate(raw).model_dump(exclude_none=True)
     except ValidationError as exc:
         raise RequestValidationError(exc.errors()) from None
-    answer = await run_in_threadpool(
-        functools.partial(service.recertify, read_session, session, keystore, cert_id, overrides,
-                          max_jobs=settings.max_jobs, opts=gate_options(settings), ca_name=settings.ca_name))
-    headers = {"Location": answer.location} if answer.location else None
-    return JSONResponse(answer.body, status_code=answer.status_code, headers=headers)
+    outcome = await run_in_threadpool(lifecycle.recertify, cert_id, overrides)
+    return admission_response(outcome)

@@ -1,47 +1,28 @@
-"""Admissions: validate a request, run the gate, and issue a signed certificate or a rejection (SPEC §3-§5, §8).
-
-Everything here is independent of FastAPI. `admit` is what `POST /v1/admissions` calls.
+"""The certificate's content (SPEC §3-§5): request checks beyond the schema, the signed payload, and the
+rejection document. No storage and no HTTP here: `service.py` stores, app/api/ answers.
 """
 
 from __future__ import annotations
 
-import hashlib
-import secrets
-from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from decimal import Decimal
 from typing import Any, Sequence
 
 from simplejson import RawJSON
-from sqlalchemy.exc import IntegrityError
-from sqlmodel import Session, select
 
 import app as app_pkg
-from app import jsonio
-from app.api.schemas import AdmissionRequest, JobIn, PolicyIn, PropertiesIn
-from app.certs import canonical, jws
-from app.certs.keys import KeyStore
-from app.errors import InvalidInput, NotFound
+from app.certificates.schemas import AdmissionRequest, JobIn, PropertiesIn
+from app.certs import canonical
+from app.certs.verify import CERT_FORMAT
+from app.errors import InvalidInput
 from app.gate import pdc
 from app.gate.model import Job, JobSet
 from app.gate.repair import Hint, RepairResult
-from app.gate.service import Admitted, GateOptions, Rejected, decide
+from app.gate.service import Admitted, Rejected
 from app.jsonio import raw_number
-from app.models import Certificate, IdempotencyRecord
+from app.models import Certificate
 from app.policy.rules import MIN_GAMMA
 from app.stl import check_stl
-
-CERT_FORMAT = "veriros.admission-certificate/v1"
-MAX_PERIOD_S = 10 * 365 * 86400   # a policy period longer than any certificate's validity can be (schemas.py)
-CERT_TYP = "veriros-cert+jwt"
-DEFAULT_POLICY: dict[str, Any] = {"alpha": Decimal("0.5"), "k": 3, "delta_rev_s": Decimal("5.0"),
-                                  "gamma": Decimal("0.05"), "prob_test": "significant", "min_trials": None,
-                                  "stale_after_s": None}
-
-
-def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
-
 
 # ---------------------------------------------------------------- validation
 
@@ -78,23 +59,6 @@ def _fraction_field(value: Decimal | None, field: str, *, low_open: bool = True,
 def _min_gamma(value: Decimal | None, field: str) -> None:
     if value is not None and value < MIN_GAMMA:
         raise InvalidInput(f"{field} must be at least {MIN_GAMMA} (got {value})", field=field)
-
-
-def resolve_policy(p: PolicyIn) -> dict[str, Any]:
-    """Merge the request's policy field by field over the defaults (SPEC §8)."""
-    merged = dict(DEFAULT_POLICY)
-    for k, v in p.model_dump(exclude_none=True).items():
-        merged[k] = v
-    _fraction_field(merged["alpha"], "policy.alpha", high_open=False)
-    _fraction_field(merged["gamma"], "policy.gamma")
-    _min_gamma(merged["gamma"], "policy.gamma")
-    if merged["delta_rev_s"] <= 0:
-        raise InvalidInput("policy.delta_rev_s must be > 0", field="policy.delta_rev_s")
-    if merged["stale_after_s"] is not None and not 0 < merged["stale_after_s"] <= MAX_PERIOD_S:
-        raise InvalidInput(f"policy.stale_after_s must be in (0, {MAX_PERIOD_S}]", field="policy.stale_after_s")
-    if merged["delta_rev_s"] > MAX_PERIOD_S:
-        raise InvalidInput(f"policy.delta_rev_s must be at most {MAX_PERIOD_S}", field="policy.delta_rev_s")
-    return merged
 
 
 def _claim_id(seen: set[str], prop_id: str, where: str) -> None:
@@ -164,7 +128,7 @@ def with_min_slack(properties: dict[str, list[dict[str, Any]]], js: JobSet,
     return {"timing": timing, "probabilistic": properties["probabilistic"]}
 
 
-# ---------------------------------------------------------------- wire forms
+# ---------------------------------------------------------------- documents
 
 def window_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
     return {"jobs": [js.jobs[i].id for i in w.jobs], "t1": js.dec(w.t1), "t2": js.dec(w.t2),
@@ -224,16 +188,7 @@ def rejection_json(d: Rejected) -> dict[str, Any]:
     return body
 
 
-# ---------------------------------------------------------------- issuance
-
-@dataclass(frozen=True)
-class Answer:
-    """An HTTP-agnostic answer: status code, JSON body, optional Location."""
-
-    status_code: int
-    body: dict[str, Any]
-    location: str | None = None
-
+# ---------------------------------------------------------------- the signed payload
 
 def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca_name: str, now: datetime,
                   policy: dict[str, Any], properties: dict[str, list[dict[str, Any]]],
@@ -260,142 +215,9 @@ def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca
     return payload
 
 
-def new_certificate_id() -> str:
-    return "cert_" + secrets.token_hex(12)
-
-
-def evaluate(req: AdmissionRequest, *, max_jobs: int,
-             opts: GateOptions) -> tuple[Admitted | Rejected, dict[str, Any], dict[str, list[dict[str, Any]]]]:
-    """Validate and decide, without touching storage (so a bad request stores nothing)."""
-    js = validate_jobs(req.jobs, max_jobs)
-    policy = resolve_policy(req.policy)
-    properties = resolve_properties(req.properties, js, policy)   # validated before spending solver time
-    return decide(js, opts), policy, properties
-
-
-def issue(session: Session, keystore: KeyStore, req: AdmissionRequest, decision: Admitted, policy: dict[str, Any],
-          properties: dict[str, list[dict[str, Any]]], *,
-          ca_name: str, supersedes: str | None = None) -> tuple[Certificate, dict[str, Any]]:
-    """Sign and stage a certificate row in `session` (the caller commits)."""
-    now = utcnow()                      # stored with microseconds: it orders the certificate list
-    cert_id = new_certificate_id()
-    properties = with_min_slack(properties, decision.jobset, decision.analysis)
-    payload = build_payload(req, decision, cert_id=cert_id, ca_name=ca_name, now=now, policy=policy,
-                            properties=properties, supersedes=supersedes)
-    payload_text = jsonio.dumps(payload)          # encoded once: signed, stored and answered as these bytes
-    token = jws.sign_encoded(payload_text.encode("utf-8"), typ=CERT_TYP, keystore=keystore)
-    row = Certificate(id=cert_id, robot_id=req.robot_id, mission_id=req.mission_id, jws=token,
-                      payload_json=payload_text, pta_hash=payload["pta"]["hash"],
-                      config_sha256=req.bindings.config_sha256,
-                      jobset_sha256=payload["bindings"]["jobset_sha256"],
-                      cert_quality=decision.cert_quality, smt_script=decision.smt.script, issued_at=now,
-                      expires_at=now + timedelta(seconds=req.validity_s), supersedes=supersedes)
-    session.add(row)
-    return row, payload
-
-
-def certificate_json(row: Certificate, status: str | None = None) -> dict[str, Any]:
+def certificate_document(row: Certificate, status: str | None = None) -> dict[str, Any]:
+    """A certificate as answered (SPEC §8): id, token and the signed payload as stored, optionally its status."""
     out: dict[str, Any] = {"id": row.id, "jws": row.jws, "payload": RawJSON(row.payload_json)}
     if status is not None:
         out["status"] = status
     return out
-
-
-def admitted_answer(row: Certificate) -> Answer:
-    return Answer(201, {"decision": "admitted", "certificate": certificate_json(row)},
-                  location=f"/v1/certificates/{row.id}")
-
-
-def _replay(session: Session, key: str, request_sha256: str) -> Answer | None:
-    rec = session.get(IdempotencyRecord, key)
-    if rec is None:
-        return None
-    if rec.request_sha256 != request_sha256:
-        raise InvalidInput("Idempotency-Key was already used with a different request body",
-                           field="Idempotency-Key")
-    return Answer(rec.status_code, jsonio.loads(rec.response_body), rec.location)
-
-
-def admit(session: Session, keystore: KeyStore, req: AdmissionRequest, *, max_jobs: int, opts: GateOptions,
-          ca_name: str, idempotency_key: str | None = None, raw_body: bytes = b"") -> Answer:
-    """POST /v1/admissions: 201 with a certificate, or 200 with the rejection (SPEC §8)."""
-    request_sha256 = hashlib.sha256(raw_body).hexdigest()
-    if idempotency_key is not None:
-        if not 1 <= len(idempotency_key) <= 255:
-            raise InvalidInput("Idempotency-Key must be 1 to 255 characters", field="Idempotency-Key")
-        replay = _replay(session, idempotency_key, request_sha256)
-        session.rollback()    # end that read now: the write lock must not be held while the gate runs
-        if replay is not None:
-            return replay
-    decision, policy, properties = evaluate(req, max_jobs=max_jobs, opts=opts)
-    if isinstance(decision, Rejected):
-        answer = Answer(200, rejection_json(decision))
-    else:
-        row, payload = issue(session, keystore, req, decision, policy, properties, ca_name=ca_name)
-        answer = admitted_answer(row)
-        on_certificate_issued(session, row, payload)
-    if idempotency_key is not None:
-        session.add(IdempotencyRecord(key=idempotency_key, request_sha256=request_sha256,
-                                      status_code=answer.status_code, response_body=jsonio.dumps(answer.body),
-                                      location=answer.location, created_at=utcnow()))
-    try:
-        session.commit()
-    except IntegrityError:
-        # A concurrent request with the same Idempotency-Key won the race: answer what it answered.
-        session.rollback()
-        replay = _replay(session, idempotency_key, request_sha256) if idempotency_key is not None else None
-        if replay is None:
-            raise
-        return replay
-    return answer
-
-
-def on_certificate_issued(session: Session, row: Certificate, payload: dict[str, Any]) -> None:
-    """Hook inside the issuing transaction: the ledger records the admission here (SPEC §6)."""
-    from app.ledger import service as ledger_service  # ledger hook (issue 3)
-
-    ledger_service.record_admission(session, row, payload)
-
-
-# ---------------------------------------------------------------- reads
-
-def get_certificate(session: Session, cert_id: str) -> Certificate:
-    row = session.get(Certificate, cert_id)
-    if row is None:
-        raise NotFound(f"no certificate {cert_id}", field="id")
-    return row
-
-
-def certificate_status(session: Session, row: Certificate, now: datetime | None = None) -> str:
-    """The status a client sees: `expired` once exp has passed, else the policy's status."""
-    from app.ledger import service as ledger_service  # ledger hook (issue 3): the status table, expiry applied
-
-    return ledger_service.current_status(session.connection(), row.id, row.expires_at, now or utcnow())
-
-
-def list_certificates(session: Session, *, robot_id: str | None, mission_id: str | None, status: str | None,
-                      limit: int, cursor: str | None) -> tuple[list[tuple[Certificate, str]], str | None]:
-    """Keyset pagination in issue order; `cursor` is the last id of the previous page."""
-    q = select(Certificate).order_by(Certificate.issued_at, Certificate.id)  # type: ignore[arg-type]
-    if robot_id is not None:
-        q = q.where(Certificate.robot_id == robot_id)
-    if mission_id is not None:
-        q = q.where(Certificate.mission_id == mission_id)
-    if cursor is not None:
-        last = session.get(Certificate, cursor)
-        if last is None:
-            raise InvalidInput("unknown cursor", field="cursor")
-        q = q.where((Certificate.issued_at > last.issued_at)
-                    | ((Certificate.issued_at == last.issued_at) & (Certificate.id > last.id)))
-    out: list[tuple[Certificate, str]] = []
-    now = utcnow()
-    for row in session.exec(q):
-        st = certificate_status(session, row, now)
-        if status is not None and st != status:
-            continue
-        out.append((row, st))
-        if len(out) > limit:
-            break
-    more = len(out) > limit
-    out = out[:limit]
-    return out, (out[-1][0].id if more and out else None)

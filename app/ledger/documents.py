@@ -1,0 +1,98 @@
+"""Signed documents for relying parties and auditors (SPEC §6, §7): status, revocation list, ledger head,
+and the ledger itself as JSON lines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy.engine import Connection, Engine
+
+from app.certs import jws
+from app.certs.jws import SigningKeySource
+from app.clock import SYSTEM, Clock
+from app.ledger import repository as repo
+from app.ledger.facts import LRU
+from app.ledger.hashing import VerifyResult, format_recorded_at
+from app.ledger.models import StatusView
+
+STATUS_CACHE_S = 1.0
+
+
+class StatusDocuments:
+    """Signed status documents, each reused for up to STATUS_CACHE_S seconds (per key store and view)."""
+
+    def __init__(self, keystore: SigningKeySource, ttl_s: int, clock: Clock = SYSTEM, size: int = 20000) -> None:
+        self.keystore = keystore
+        self.ttl_s = ttl_s
+        self.clock = clock
+        self._cache = LRU(size)
+
+    def document(self, view: StatusView) -> dict[str, Any]:
+        """The signed document for `view` (a cached copy while it is younger than STATUS_CACHE_S)."""
+        mono = self.clock.monotonic()
+        cached = self._cache.get(view)
+        if cached is not None and mono - cached[0] < STATUS_CACHE_S:
+            doc: dict[str, Any] = cached[1]
+            return doc
+        doc = status_document(view, self.keystore, self.ttl_s, self.clock.now())
+        self._cache.put(view, (mono, doc))
+        return doc
+
+
+def status_document(view: StatusView, keystore: SigningKeySource, ttl_s: int,
+                    now: datetime | None = None) -> dict[str, Any]:
+    """The signed OCSP-style status (SPEC §7): the fields plus `jws` over exactly those fields.
+
+    Signed anew on each call; `StatusDocuments` reuses one for a short while, as OCSP responders pre-produce.
+    """
+    now = now or SYSTEM.now()
+    fields: dict[str, Any] = {
+        "certificate_id": view.certificate_id, "status": view.status, "reason": view.reason,
+        "property_id": view.property_id, "since": view.since, "evaluated_through": view.evaluated_through,
+        "produced_at": format_recorded_at(now), "next_update": format_recorded_at(now + timedelta(seconds=ttl_s)),
+    }
+    return {**fields, "jws": jws.sign(fields, typ=jws.TYP_STATUS, keystore=keystore)}
+
+
+def revocation_document(conn: Connection, since: int, limit: int, keystore: SigningKeySource, ttl_s: int,
+                        now: datetime | None = None) -> dict[str, Any]:
+    """Signed list of revocations after ledger seq `since`, oldest first; `next_since` continues it."""
+    now = now or SYSTEM.now()
+    revs = repo.revocations(conn, since, limit)
+    fields: dict[str, Any] = {
+        "revocations": [{"certificate_id": r.certificate_id, "reason": r.reason, "revoked_at": r.revoked_at,
+                         "ledger_seq": r.ledger_seq} for r in revs],
+        "next_since": revs[-1].ledger_seq if revs else since,
+        "produced_at": format_recorded_at(now), "next_update": format_recorded_at(now + timedelta(seconds=ttl_s)),
+    }
+    return {**fields, "jws": jws.sign(fields, typ=jws.TYP_REVOCATIONS, keystore=keystore)}
+
+
+def head_document(conn: Connection, keystore: SigningKeySource, now: datetime | None = None) -> dict[str, Any]:
+    """The signed ledger head `{"seq", "hash", "produced_at"}`."""
+    h = repo.head(conn)
+    fields: dict[str, Any] = {"seq": h.seq, "hash": h.hash, "produced_at": format_recorded_at(now or SYSTEM.now())}
+    return {**fields, "jws": jws.sign(fields, typ=jws.TYP_LEDGER_HEAD, keystore=keystore)}
+
+
+def verify_ledger(conn: Connection) -> VerifyResult:
+    """Recompute the whole chain from the stored rows."""
+    return repo.verify(conn)
+
+
+def entry_lines(engine: Engine, from_seq: int, limit: int, page: int = 5000) -> Iterator[bytes]:
+    """Ledger entries as JSON lines (the hashed fields plus `hash`), read in pages."""
+    nxt, left = from_seq, limit
+    with engine.connect() as conn:
+        while left > 0:
+            rows = repo.read_range(conn, nxt, min(page, left))
+            conn.rollback()
+            for e in rows:
+                yield (e.to_json_line() + "\n").encode("utf-8")
+            if len(rows) < min(page, left):
+                return
+            left -= len(rows)
+            nxt = rows[-1].seq + 1

@@ -1,0 +1,115 @@
+"""Certificate facts the ledger needs (robot, PTA hash, policy, property kinds), read once and cached.
+
+Certificates never change after issuance, so the cache never goes stale; it is keyed by database URL so
+several databases in one process (tests) never mix.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy.engine import Connection, Engine
+
+from app import jsonio
+from app.errors import NotFound
+from app.ledger.models import utc
+from app.policy.rules import CertificatePolicy
+
+
+def parse_db_time(v: Any) -> datetime:
+    """A DateTime column as SQLite stores it (naive UTC text) or as SQLAlchemy returns it."""
+    if isinstance(v, datetime):
+        return utc(v)
+    return utc(datetime.fromisoformat(str(v)))
+
+
+@dataclass(frozen=True)
+class CertMeta:
+    """The immutable facts of a certificate that ingestion and the policy need (cached per process)."""
+
+    id: str
+    robot_id: str
+    pta_hash: str
+    config_sha256: str | None
+    issued_at: datetime
+    expires_at: datetime
+    policy: CertificatePolicy
+    kinds: Mapping[str, str]                 # property id -> deadlines | stl | probabilistic
+    deadline_jobs: Mapping[str, frozenset[str]]
+
+
+class LRU:
+    """A small thread-safe least-recently-used map."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._d: OrderedDict[Any, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: Any) -> Any:
+        with self._lock:
+            v = self._d.get(key)
+            if v is not None:
+                self._d.move_to_end(key)
+            return v
+
+    def put(self, key: Any, value: Any) -> None:
+        with self._lock:
+            self._d[key] = value
+            self._d.move_to_end(key)
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+
+_META = LRU(20000)
+
+
+def meta_from_row(cert_id: str, robot_id: str, pta_hash: str, config_sha256: str | None, issued_at: Any,
+                  expires_at: Any, payload_json: str) -> CertMeta:
+    """The facts of one `certificates` row."""
+    payload = jsonio.loads(payload_json)
+    props = payload.get("properties") or {}
+    kinds: dict[str, str] = {}
+    jobs: dict[str, frozenset[str]] = {}
+    for p in props.get("timing") or []:
+        kinds[p["id"]] = p.get("kind", "deadlines")
+        if kinds[p["id"]] == "deadlines":
+            jobs[p["id"]] = frozenset(p.get("jobs") or [j["id"] for j in props["schedulability"]["jobs"]])
+    for p in props.get("probabilistic") or []:
+        kinds[p["id"]] = "probabilistic"
+    return CertMeta(cert_id, robot_id, pta_hash, config_sha256, parse_db_time(issued_at),
+                    parse_db_time(expires_at), CertificatePolicy.from_payload(payload), kinds, jobs)
+
+
+def cert_meta(conn: Connection, cert_id: str) -> CertMeta:
+    """The certificate's facts (cached: certificates never change after issuance), or NotFound."""
+    key = (str(conn.engine.url), cert_id)
+    m: CertMeta | None = _META.get(key)
+    if m is not None:
+        return m
+    rows = conn.exec_driver_sql("SELECT id, robot_id, pta_hash, config_sha256, issued_at, expires_at, payload_json "
+                                "FROM certificates WHERE id = ?", (cert_id,)).fetchall()
+    if not rows:
+        raise NotFound(f"no certificate {cert_id}", field="id")
+    m = meta_from_row(*rows[0])
+    _META.put(key, m)
+    return m
+
+
+def cert_meta_of(engine: Engine, cert_id: str) -> CertMeta:
+    """`cert_meta` that opens a read connection only on a cache miss."""
+    m: CertMeta | None = _META.get((str(engine.url), cert_id))
+    if m is not None:
+        return m
+    with engine.connect() as conn:
+        return cert_meta(conn, cert_id)
+
+
+def cert_metas(conn: Connection, cert_ids: set[str]) -> dict[str, CertMeta]:
+    """`cert_meta` for each id."""
+    return {cid: cert_meta(conn, cid) for cid in cert_ids}

@@ -1,0 +1,155 @@
+"""Storing evidence (SPEC §6): group commit of validated batches, and the in-process append notifications."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sqlalchemy.engine import Connection, Engine
+
+from app.clock import SYSTEM, Clock
+from app.errors import Conflict, InternalError, StorageUnavailable
+from app.ledger import repository as repo
+from app.ledger.evidence import PreparedTuple
+from app.ledger.facts import CertMeta
+from app.ledger.hashing import format_recorded_at
+from app.ledger.models import IngestResult, LedgerHead
+
+KIND_EVIDENCE = "evidence"
+
+
+class AppendListeners:
+    """In-process wake-ups (the policy worker's) called after each committed append."""
+
+    def __init__(self) -> None:
+        self._fns: list[Callable[[], None]] = []
+        self._lock = threading.Lock()
+
+    def add(self, fn: Callable[[], None]) -> Callable[[], None]:
+        """Register `fn`; returns a function that unregisters it."""
+        with self._lock:
+            self._fns.append(fn)
+
+        def unregister() -> None:
+            with self._lock:
+                if fn in self._fns:
+                    self._fns.remove(fn)
+        return unregister
+
+    def notify(self) -> None:
+        """Call every registered function (after a commit that appended entries)."""
+        with self._lock:
+            fns = list(self._fns)
+        for fn in fns:
+            fn()
+
+
+def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple], recorded_at: str) -> IngestResult:
+    """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index."""
+    existing = repo.existing_evidence(conn, meta.id, [p.robot_seq for p in prepared])
+    seen: dict[int, str] = {}
+    new: list[PreparedTuple] = []
+    duplicates = 0
+    for i, p in enumerate(prepared):
+        before = seen.get(p.robot_seq, existing.get(p.robot_seq))
+        if before is not None:
+            if before != p.body_text:
+                raise Conflict(f"tuples[{i}].seq {p.robot_seq} is already taken by a tuple with different "
+                               "content; nothing stored", field=f"tuples[{i}].seq")
+            duplicates += 1
+            continue
+        seen[p.robot_seq] = p.body_text
+        new.append(p)
+    entries = repo.append(conn, [(KIND_EVIDENCE, meta.id, p.body_text) for p in new], recorded_at)
+    repo.insert_evidence_index(conn, [(meta.id, p.robot_seq, e.seq) for p, e in zip(new, entries)])
+    h = LedgerHead(entries[-1].seq, entries[-1].hash) if entries else repo.head(conn)
+    return IngestResult(len(new), duplicates, h)
+
+
+@dataclass(eq=False)
+class _Job:
+    meta: CertMeta
+    prepared: list[PreparedTuple]
+    result: IngestResult | None = None
+    error: BaseException | None = None
+    done: bool = False
+
+
+class GroupCommitter:
+    """Group commit: concurrent batches share one write transaction and one fsync.
+
+    Leader/follower: a request whose batch arrives while a commit is running waits; when that commit ends, the
+    first waiter leads the next transaction with every batch queued meanwhile. Each batch is checked (retries,
+    reused seqs) before any of its rows are written, so a conflict in one batch refuses that batch only; a
+    failed commit fails every batch of the group, and none of them was answered before it.
+    """
+
+    MAX_GROUP = 64
+
+    def __init__(self, engine: Engine, listeners: AppendListeners | None = None, clock: Clock = SYSTEM) -> None:
+        self.engine = engine
+        self.listeners = listeners or AppendListeners()
+        self.clock = clock
+        self._cond = threading.Condition()
+        self._pending: list[_Job] = []
+        self._leading = False
+        self.commits = 0
+        self.batches = 0
+
+    def submit(self, meta: CertMeta, prepared: list[PreparedTuple]) -> IngestResult:
+        """Store a validated batch durably (with whatever batches arrive meanwhile); retries are counted."""
+        job = _Job(meta, prepared)
+        with self._cond:
+            self._pending.append(job)
+            while self._leading and not job.done:
+                self._cond.wait()
+            lead = not job.done
+            if lead:
+                self._leading = True
+                group, self._pending = self._pending[:self.MAX_GROUP], self._pending[self.MAX_GROUP:]
+        if lead:
+            try:
+                self._run(group)
+            finally:
+                with self._cond:
+                    self._leading = False
+                    for j in group:
+                        j.done = True
+                    self._cond.notify_all()
+        if job.error is not None:
+            raise job.error
+        assert job.result is not None
+        return job.result
+
+    def _run(self, group: list[_Job]) -> None:
+        try:
+            with self.engine.connect() as conn:
+                with conn.begin():  # BEGIN IMMEDIATE: the head is read under the lock
+                    recorded_at = format_recorded_at(self.clock.now())
+                    for job in group:
+                        try:
+                            job.result = store_batch(conn, job.meta, job.prepared, recorded_at)
+                        except Conflict as exc:
+                            job.error = exc
+        except BaseException as exc:  # noqa: BLE001 - every batch of the group learns the commit failed
+            for job in group:
+                job.result = None
+                job.error = job.error if isinstance(job.error, Conflict) else _shared_error(exc)
+            return
+        self.commits += 1
+        self.batches += len(group)
+        if any(j.result is not None and j.result.accepted for j in group):
+            self.listeners.notify()
+
+
+def _shared_error(exc: BaseException) -> BaseException:
+    """A fresh exception per waiting request (one instance must not be raised in several threads)."""
+    from sqlalchemy.exc import OperationalError
+
+    if isinstance(exc, (OperationalError, sqlite3.OperationalError)):
+        orig = getattr(exc, "orig", exc)
+        return StorageUnavailable(f"storage unavailable: {orig}")
+    return InternalError(f"evidence commit failed: {type(exc).__name__}", error_id=uuid.uuid4().hex)
