@@ -11,6 +11,7 @@ from sqlmodel import Session
 from starlette.responses import Response
 
 from app import jsonio
+from app.api.errors import UnsupportedMediaType, domain_error_response
 from app.auth import Principal, authenticate
 from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
@@ -34,10 +35,6 @@ class DecimalRequest(Request):
         return self._json
 
 
-class UnsupportedMediaType(VerirosError):
-    code = "unsupported_media_type"
-
-
 class DecimalRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -45,8 +42,6 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            from app.api.errors import domain_error_response
-
             if takes_body and not req.headers.get("authorization"):
                 # Every body-taking route needs a token: an anonymous caller gets 401 before any parsing.
                 return domain_error_response(Unauthenticated("missing bearer token"))

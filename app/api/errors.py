@@ -14,8 +14,16 @@ from starlette.responses import Response
 
 from app import errors
 from app.api.responses import JSONResponse
+from app.certs.keys import KeyStoreError
+from app.extract import ExtractError
 
 log = logging.getLogger("veriros.api")
+
+class UnsupportedMediaType(errors.VerirosError):
+    """A body that is not JSON (HTTP 415)."""
+
+    code = "unsupported_media_type"
+
 
 STATUS: dict[type[errors.VerirosError], int] = {
     errors.InvalidInput: 422,
@@ -26,6 +34,10 @@ STATUS: dict[type[errors.VerirosError], int] = {
     errors.StorageUnavailable: 503,
     errors.InternalError: 500,
     errors.VerificationFailed: 422,
+    UnsupportedMediaType: 415,
+    ExtractError: 422,
+    # The key store's messages name server paths: a client learns only that it broke (error id, server log).
+    KeyStoreError: 500,
 }
 
 
@@ -39,13 +51,11 @@ def error_response(status: int, code: str, message: str, *, field: str | None = 
     return JSONResponse({"error": body}, status_code=status, headers=headers)
 
 
-def _status_for(exc: errors.VerirosError) -> int:
-    if exc.code == "unsupported_media_type":
-        return 415
+def _status_for(exc: errors.VerirosError) -> int | None:
     for cls in type(exc).__mro__:
         if cls in STATUS:
             return STATUS[cls]
-    return 400
+    return None
 
 
 def _loc_text(loc: tuple[Any, ...] | list[Any]) -> str:
@@ -78,7 +88,13 @@ def validation_message(exc: RequestValidationError, body: Any) -> tuple[str, str
 
 
 def domain_error_response(exc: errors.VerirosError) -> Response:
+    """The HTTP answer for a domain error; 500 `internal_error` with an error id (never the message) when the
+    error is unmapped or internal, so no server detail such as a file path reaches a client."""
     status = _status_for(exc)
+    if status is None or (status == 500 and not isinstance(exc, errors.InternalError)):
+        error_id = getattr(exc, "error_id", None) or uuid.uuid4().hex
+        log.error("internal error %s (error id %s): %s", type(exc).__name__, error_id, exc.message)
+        return error_response(500, "internal_error", "internal error; see the server log", error_id=error_id)
     error_id = getattr(exc, "error_id", None)
     message = exc.message
     if exc.field and exc.field not in message:
