@@ -16,7 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app import jsonio
+from app import jsonio, migrate_cli
+from app.errors import SchemaNotAtHead
 
 DEFAULT_SERVER = "http://127.0.0.1:8080"
 Handler = Callable[[argparse.Namespace], int]
@@ -51,7 +52,7 @@ class NoDatabase(Exception):
 def _open_db(args: argparse.Namespace, *, create: bool = True) -> Any:
     """The data directory's database, migrated. Commands that only read refuse a directory without one (a
     mistyped --data-dir would otherwise look like an empty, healthy CA); others say when they made one."""
-    from app.db import make_engine, upgrade
+    from app.db import make_engine, require_head, upgrade
 
     settings = _settings(args)
     db = settings.data_dir / "veriros.db"
@@ -61,7 +62,7 @@ def _open_db(args: argparse.Namespace, *, create: bool = True) -> Any:
                              "$VERIROS_DATA_DIR) the directory `veriros serve` uses?")
         print(f"veriros: note: created a new database in {settings.data_dir.resolve()}", file=sys.stderr)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    upgrade(settings.database_url)
+    (upgrade if create else require_head)(settings.database_url)  # read-side commands never migrate
     return make_engine(settings.database_url)
 
 
@@ -367,6 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", default=None,
                    help="run on this (new or empty) data directory and keep it, instead of a temporary one")
     p.set_defaults(func=cmd_demo)
+    migrate_cli.register(sub)
     return ap
 
 
@@ -377,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         return handler(args)
     except NoDatabase as exc:
         return _err(str(exc))
+    except SchemaNotAtHead as exc:
+        return _err(exc.message)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

@@ -7,9 +7,13 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import event
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import event, pool
 from sqlalchemy.engine import Engine
 from sqlmodel import create_engine
+
+from app.errors import SchemaNotAtHead
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
@@ -56,3 +60,38 @@ def alembic_config(url: str) -> Config:
 def upgrade(url: str) -> None:
     """Apply every migration up to head (what `veriros serve` does on start)."""
     command.upgrade(alembic_config(url), "head")
+
+
+def head_revision() -> str:
+    """The newest migration's revision id."""
+    head = ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
+    assert head is not None, "migrations/ has no revisions"
+    return head
+
+
+def current_revision(url: str) -> str | None:
+    """The revision the database at `url` is at (None for a database no migration has touched)."""
+    engine = create_engine(url, poolclass=pool.NullPool)
+    try:
+        with engine.connect() as conn:
+            return MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
+
+
+def require_head(url: str) -> None:
+    """Refuse a database whose schema is not at head, without changing it (what read-only commands call).
+
+    Migrating is `veriros serve`'s and `veriros migrate`'s job: a command that only reads must not alter the
+    schema under a running server of another version.
+    """
+    current, head = current_revision(url), head_revision()
+    if current == head:
+        return
+    script = ScriptDirectory.from_config(alembic_config(url))
+    known = current is None or any(r.revision == current for r in script.walk_revisions())
+    if not known:
+        raise SchemaNotAtHead(f"the database is at revision {current}, which this veriros does not know "
+                              f"(head is {head}): it was written by a newer version")
+    raise SchemaNotAtHead(f"the database is at revision {current or 'none'}, behind head {head}: "
+                          "run `veriros migrate` (with the same --data-dir) first")

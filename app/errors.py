@@ -56,3 +56,9 @@ class VerificationFailed(VerirosError):
     """An offline check of a certificate, status or revocation list failed."""
 
     code = "verification_failed"
+
+
+class SchemaNotAtHead(VerirosError):
+    """The database's schema is not the one this version of veriros uses (older: run `veriros migrate`)."""
+
+    code = "schema_not_at_head"

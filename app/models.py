@@ -1,9 +1,14 @@
-"""Tables of the CA itself: API tokens, certificates and idempotency records (schema: migrations/)."""
+"""Tables of the CA itself: API tokens, certificates and idempotency records.
+
+The schema comes from migrations/ only; these declarations match it column for column (types included), which
+tests/unit/test_migrations.py checks with Alembic's autogenerate comparison.
+"""
 
 from __future__ import annotations
 
 from datetime import datetime
 
+from sqlalchemy import Text
 from sqlmodel import Field, SQLModel
 
 
@@ -25,13 +30,13 @@ class Certificate(SQLModel, table=True):
     id: str = Field(primary_key=True)
     robot_id: str = Field(index=True)
     mission_id: str | None = Field(default=None, index=True)
-    jws: str
-    payload_json: str                                 # the signed payload, canonical numbers preserved
+    jws: str = Field(sa_type=Text)
+    payload_json: str = Field(sa_type=Text)           # the signed payload, canonical numbers preserved
     pta_hash: str
     config_sha256: str | None = None
     jobset_sha256: str
     cert_quality: str
-    smt_script: str
+    smt_script: str = Field(sa_type=Text)
     issued_at: datetime
     expires_at: datetime
     supersedes: str | None = None
@@ -44,6 +49,6 @@ class IdempotencyRecord(SQLModel, table=True):
     key: str = Field(primary_key=True)                # "<token id>:<Idempotency-Key header>"
     request_sha256: str
     status_code: int
-    response_body: str
+    response_body: str = Field(sa_type=Text)
     location: str | None = None
     created_at: datetime

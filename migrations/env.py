@@ -6,7 +6,9 @@ from alembic import context
 from sqlalchemy import pool
 from sqlmodel import SQLModel, create_engine
 
-import app.models  # noqa: F401  (register tables for autogenerate)
+# Every module that declares tables, so autogenerate compares the whole schema (tests/unit/test_migrations.py).
+import app.ledger.models  # noqa: F401
+import app.models  # noqa: F401
 
 config = context.config
 target_metadata = SQLModel.metadata

@@ -34,6 +34,7 @@ STATUS: dict[type[errors.VerirosError], int] = {
     errors.StorageUnavailable: 503,
     errors.InternalError: 500,
     errors.VerificationFailed: 422,
+    errors.SchemaNotAtHead: 503,            # a server on a database it cannot use is unavailable, not broken
     UnsupportedMediaType: 415,
     ExtractError: 422,
     # The key store's messages name server paths: a client learns only that it broke (error id, server log).

@@ -31,11 +31,11 @@ from app.certs.jws import (
 )
 from app.errors import VerificationFailed
 from app.gate.model import Job
+from app.numbers import NumberError, json_number
 
 CERT_FORMAT = "veriros.admission-certificate/v1"
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _PTA_HASH = re.compile(r"^sha256:[0-9a-f]{64}$")
-_MAX_MAGNITUDE = Decimal(10) ** 12
 
 _DOC_KIND = {TYP_STATUS: "status", TYP_REVOCATIONS: "revocations", TYP_LEDGER_HEAD: "ledger_head"}
 
@@ -66,15 +66,12 @@ def _number(value: Any, where: str) -> Decimal:
 
     Precision needs no bound here: the checks run under a context that traps any rounding.
     """
-    if type(value) is Decimal:
-        d = value
-    elif type(value) is int:
-        d = Decimal(value)
-    else:
+    if type(value) is not int and type(value) is not Decimal:
         raise VerificationFailed(f"{where} must be a number, not {value!r}")
-    if not d.is_finite() or not -_MAX_MAGNITUDE < d < _MAX_MAGNITUDE:
-        raise VerificationFailed(f"{where} = {value} is out of range")
-    return d
+    try:
+        return json_number(value, request=False)
+    except NumberError:
+        raise VerificationFailed(f"{where} = {value} is out of range") from None
 
 
 def _t(d: Decimal) -> str:

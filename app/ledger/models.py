@@ -9,7 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime, timezone
 
+from sqlalchemy import REAL, Index, Text, text
 from sqlmodel import Field, SQLModel
+
+# Migration 0002 writes these tables in raw SQL, so the declarations below say exactly what SQLite reports:
+# TEXT columns (not VARCHAR), REAL for the lease, and primary keys declared without NOT NULL (an INTEGER
+# PRIMARY KEY is the rowid and is never NULL, but SQLite reports both kinds as nullable).
+_PK_AS_CREATED = {"nullable": True}
 
 
 class LedgerRow(SQLModel, table=True):
@@ -17,13 +23,13 @@ class LedgerRow(SQLModel, table=True):
 
     __tablename__ = "ledger_entries"
 
-    seq: int = Field(primary_key=True)
-    kind: str                               # admission | evidence | status | revocation
-    certificate_id: str | None = None
-    body: str
-    recorded_at: str                        # RFC 3339 UTC, exactly as hashed
-    prev_hash: str
-    hash: str
+    seq: int = Field(primary_key=True, sa_column_kwargs=_PK_AS_CREATED)
+    kind: str = Field(sa_type=Text)         # admission | evidence | status | revocation
+    certificate_id: str | None = Field(default=None, sa_type=Text)
+    body: str = Field(sa_type=Text)
+    recorded_at: str = Field(sa_type=Text)  # RFC 3339 UTC, exactly as hashed
+    prev_hash: str = Field(sa_type=Text)
+    hash: str = Field(sa_type=Text)
 
 
 class EvidenceIndexRow(SQLModel, table=True):
@@ -31,7 +37,7 @@ class EvidenceIndexRow(SQLModel, table=True):
 
     __tablename__ = "evidence_index"
 
-    certificate_id: str = Field(primary_key=True)
+    certificate_id: str = Field(primary_key=True, sa_type=Text)
     robot_seq: int = Field(primary_key=True)
     ledger_seq: int
 
@@ -40,17 +46,22 @@ class CertificateStatusRow(SQLModel, table=True):
     """A certificate's current status and the policy state it was computed from (JSON, rules.state_to_json)."""
 
     __tablename__ = "certificate_status"
+    __table_args__ = (
+        Index("ix_certificate_status_revoked", "revoked_seq", sqlite_where=text("revoked_seq IS NOT NULL")),
+        Index("ix_certificate_status_stale", "stale_at", sqlite_where=text("stale_at IS NOT NULL")),
+        Index("ix_certificate_status_status", "status"),
+    )
 
-    certificate_id: str = Field(primary_key=True)
-    status: str
-    reason: str | None = None
-    property_id: str | None = None
-    since: str                              # RFC 3339: recorded_at of the entry that set the status
+    certificate_id: str = Field(primary_key=True, sa_type=Text, sa_column_kwargs=_PK_AS_CREATED)
+    status: str = Field(sa_type=Text)
+    reason: str | None = Field(default=None, sa_type=Text)
+    property_id: str | None = Field(default=None, sa_type=Text)
+    since: str = Field(sa_type=Text)        # RFC 3339: recorded_at of the entry that set the status
     since_seq: int
-    revoked_at: str | None = None
+    revoked_at: str | None = Field(default=None, sa_type=Text)
     revoked_seq: int | None = None
-    stale_at: str | None = None             # when the stale timer would fire (stale_after_s), RFC 3339
-    state: str
+    stale_at: str | None = Field(default=None, sa_type=Text)  # when the stale timer fires (stale_after_s)
+    state: str = Field(sa_type=Text)
     version: int = 0                        # bumped on every write; the worker's optimistic check
 
 
@@ -59,11 +70,11 @@ class PolicyWorkerRow(SQLModel, table=True):
 
     __tablename__ = "policy_worker"
 
-    id: int = Field(primary_key=True)
+    id: int = Field(primary_key=True, sa_column_kwargs=_PK_AS_CREATED)
     cursor: int
-    holder: str | None = None
-    lease_until: float = 0
-    heartbeat_at: str | None = None
+    holder: str | None = Field(default=None, sa_type=Text)
+    lease_until: float = Field(default=0, sa_type=REAL)
+    heartbeat_at: str | None = Field(default=None, sa_type=Text)
 
 
 @dataclass(frozen=True, slots=True)
