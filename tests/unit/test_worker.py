@@ -17,6 +17,7 @@ from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
 from app.config import Settings
 from app.db import make_engine, upgrade
+from app.errors import InvalidInput
 from app.ledger import repository
 from app.ledger.core import Ledger
 from app.ledger.status import read_status
@@ -58,7 +59,7 @@ class Env:
             return read_status(conn, cert["id"])
 
     def worker(self, **kw: Any) -> PolicyWorker:
-        return PolicyWorker(self.engine, self.read, **kw)
+        return PolicyWorker(self.engine, self.read, listeners=self.ledger.listeners, **kw)
 
     def snapshot(self) -> tuple[list[Any], list[Any], int]:
         """Everything the worker produced: status rows, its ledger entries (without timestamps), the cursor."""
@@ -314,3 +315,22 @@ def test_worker_processes_big_batches_without_losing_order(env: Env) -> None:
     states = {r[0]: json.loads(r[6]) for r in rows}
     for c in certs:
         assert states[c["id"]]["observations"] == 1000
+
+
+def test_a_time_beyond_40_decimal_places_is_refused_not_rounded_into_a_revocation(env: Env) -> None:
+    # Regression: evidence once had its own number parser without SPEC §1's 40-place bound, so t = 1e-500 was
+    # stored, the span t - t_first was rounded to 5, and delta_rev_s = 5 revoked before k failures.
+    cert = env.admit("r1", policy={"k": 5, "delta_rev_s": 5})
+    with pytest.raises(InvalidInput) as info:
+        env.post(cert, [timing(1, "-1", t="1e-500"), timing(2, "-1", t="5")])
+    assert info.value.field == "tuples[0].t" and "40 decimal places" in info.value.message
+    with env.read.connect() as conn:                   # nothing stored
+        assert conn.exec_driver_sql("SELECT COUNT(*) FROM ledger_entries WHERE kind = 'evidence'").scalar() == 0
+    # At the bound the span is computed exactly: 5 - 1e-40 < delta_rev_s, and 2 < k failures: not revoked.
+    env.post(cert, [timing(1, "-1", t="1e-40"), timing(2, "-1", t="5")])
+    w = env.worker()
+    w.drain()
+    assert env.status(cert).status == "degraded"
+    env.post(cert, [timing(3, "-1", t="5.0000000001")])   # now the failing run spans more than 5 s
+    w.drain()
+    assert env.status(cert).status == "revoked"
