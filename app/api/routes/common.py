@@ -1,4 +1,4 @@
-"""Shared route bits: the documented error answers, settings → gate options, admission outcomes → HTTP."""
+"""Shared route bits: the documented error answers and admission outcomes → HTTP."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from starlette.responses import Response
 from app.api.responses import JSONResponse
 from app.api.schemas import ErrorResponse
 from app.certificates.service import ADMITTED, AdmissionOutcome
-from app.config import Settings
-from app.gate.service import GateOptions
 
 ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorResponse, "description": "missing or unknown token"},
@@ -23,11 +21,6 @@ ERRORS: dict[int | str, dict[str, Any]] = {
 
 
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse, "description": "no such resource"}}
-
-
-def gate_options(settings: Settings) -> GateOptions:
-    return GateOptions(timeout_ms=settings.smt_timeout_ms, seed=settings.smt_seed, max_hints=settings.max_hints,
-                       repair_iterations=settings.repair_iterations)
 
 
 def admission_response(outcome: AdmissionOutcome) -> Response:
