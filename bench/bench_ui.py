@@ -15,6 +15,7 @@ from __future__ import annotations
 import statistics
 import tempfile
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,7 @@ def timed(client: TestClient, path: str, runs: int = RUNS) -> tuple[float, float
 
 def clone_certificates(app: Any, template_id: str, n: int) -> None:
     """n copies of one admitted certificate under new ids, each with its admission entry and status row."""
-    from app.ledger import service
+    from app.ledger.transitions import record_admission
 
     with Session(app.state.engine) as s:
         row = s.get(Certificate, template_id)
@@ -60,7 +61,7 @@ def clone_certificates(app: Any, template_id: str, n: int) -> None:
                                   "mission_id": f"route-{i % 200}"})
             s.add(copy)
             s.flush()
-            service.record_admission(s, copy, payload)
+            record_admission(s.connection(), copy, payload, datetime.now(timezone.utc))
             if i % 1000 == 999:
                 s.commit()
         s.commit()

@@ -19,15 +19,19 @@ from pydantic import ValidationError
 from sqlalchemy.engine import Connection
 from sqlmodel import Session
 
-from app import admission, jsonio
-from app.api.schemas import AdmissionRequest
+from app import jsonio
+from app.certificates import repository as certificates
+from app.certificates.payload import rejection_json
+from app.certificates.schemas import AdmissionRequest
+from app.certificates.service import AdmissionOutcome, Lifecycle, evaluate
 from app.errors import InvalidInput, NotFound
 from app.gate import repair
 from app.gate.model import Job, JobSet
 from app.gate.service import Admitted, GateOptions, Rejected
 from app.ledger import repository as repo
-from app.ledger import service
+from app.ledger.documents import verify_ledger
 from app.ledger.models import StatusView
+from app.ledger.status import read_status
 from app.policy import rules
 from app.ui import charts
 
@@ -329,10 +333,10 @@ def _evidence_series(conn: Connection, cert_id: str, payload: Mapping[str, Any],
 
 def certificate_view(session: Session, cert_id: str, now: datetime | None = None) -> CertificateView:
     """The certificate page's data: payload, status, history, chart inputs, evidence series, SMT head."""
-    row = admission.get_certificate(session, cert_id)
+    row = certificates.get(session, cert_id)
     payload = jsonio.loads(row.payload_json)
     conn = session.connection()
-    status = service.read_status(conn, cert_id, now)
+    status = read_status(conn, cert_id, now or _utcnow())
     sched = (payload.get("properties") or {}).get("schedulability") or {}
     jobs, pieces = gantt_inputs(sched)
     windows = demand_windows(jobs)
@@ -348,7 +352,8 @@ def certificate_view(session: Session, cert_id: str, now: datetime | None = None
 
 def smt_script(session: Session, cert_id: str) -> str:
     """The certificate's SMT-LIB2 instance, as `GET /v1/certificates/{id}/smt` serves it."""
-    return admission.get_certificate(session, cert_id).smt_script
+    script: str = certificates.get(session, cert_id).smt_script
+    return script
 
 
 @dataclass(frozen=True)
@@ -385,7 +390,7 @@ class LedgerSummary:
 def ledger_summary(conn: Connection) -> LedgerSummary:
     """The ledger head and a full chain re-check (the log page's verify result)."""
     h = repo.head(conn)
-    v = service.verify_ledger(conn).to_dict()
+    v = verify_ledger(conn).to_dict()
     return LedgerSummary(h.seq, h.hash, int(v["entries"]), bool(v["ok"]), v["first_bad_seq"])
 
 
@@ -435,7 +440,7 @@ def parse_mission(text: str) -> tuple[AdmissionRequest, Any]:
 
 
 def _decide(req: AdmissionRequest, max_jobs: int, opts: GateOptions) -> Admitted | Rejected:
-    decision, _policy, _props = admission.evaluate(req, max_jobs=max_jobs, opts=opts)
+    decision: Admitted | Rejected = evaluate(req, max_jobs=max_jobs, opts=opts)[0]
     return decision
 
 
@@ -448,7 +453,7 @@ def check_mission(text: str, *, max_jobs: int, opts: GateOptions) -> MissionChec
     pieces = [charts.GanttPiece(js.jobs[p.job].id, js.dec(p.start), js.dec(p.end)) for p in a.schedule]
     windows = demand_windows(jobs)
     if isinstance(decision, Rejected):
-        body = admission.rejection_json(decision)
+        body = rejection_json(decision)
         violations = [charts.DemandWindow(js.dec(w.t1), js.dec(w.t2), js.dec(w.demand)) for w in a.violations]
         return MissionCheck(text, req, False, jobs, pieces, violations, body["unsat_core"], body["repair_hints"],
                             body["plan"], body["plan_reason"], js.dec(a.min_slack), windows)
@@ -503,23 +508,17 @@ def _pretty(obj: Any, depth: int) -> str:
     return jsonio.dumps(obj)
 
 
-def admit_mission(session: Session, keystore: Any, text: str, *, max_jobs: int, opts: GateOptions,
-                  ca_name: str) -> admission.Answer:
-    """Admit a pasted mission exactly as `POST /v1/admissions` does (201 certificate or 200 rejection)."""
+def admit_mission(lifecycle: Lifecycle, text: str) -> AdmissionOutcome:
+    """Admit a pasted mission exactly as `POST /v1/admissions` does (a certificate, or the rejection)."""
     req, _body = parse_mission(text)
-    return admission.admit(session, keystore, req, max_jobs=max_jobs, opts=opts, ca_name=ca_name,
-                           raw_body=text.encode("utf-8"))
+    return lifecycle.admit(req, raw_body=text.encode("utf-8"))
 
 
-def revoke(read_session: Session, session: Session, cert_id: str, comment: str | None, keystore: Any,
-           ttl_s: int) -> dict[str, Any]:
-    """Revoke by hand (reason `manual`), as `POST .../revoke` does."""
-    return service.manual_revoke(read_session, session, cert_id, comment, keystore, ttl_s)
+def revoke(lifecycle: Lifecycle, cert_id: str, comment: str | None) -> bool:
+    """Revoke by hand (reason `manual`), as `POST .../revoke` does; False if it was revoked already."""
+    return lifecycle.revoke(cert_id, comment)
 
 
-def recertify(read_session: Session, session: Session, keystore: Any, cert_id: str, *, max_jobs: int,
-              opts: GateOptions, ca_name: str) -> admission.Answer:
+def recertify(lifecycle: Lifecycle, cert_id: str) -> AdmissionOutcome:
     """Recertify with the old job set, as `POST .../recertify` with an empty body does."""
-    answer: admission.Answer = service.recertify(read_session, session, keystore, cert_id, {}, max_jobs=max_jobs,
-                                                 opts=opts, ca_name=ca_name)
-    return answer
+    return lifecycle.recertify(cert_id, {})

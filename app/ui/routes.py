@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Coroutine
+from datetime import datetime
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,6 @@ from starlette.responses import HTMLResponse, PlainTextResponse, RedirectRespons
 from app import errors
 from app.api.errors import STATUS
 from app.api.responses import JSONResponse
-from app.api.routes.common import gate_options
 from app.auth import Principal, authenticate
 from app.config import Settings
 from app.ui import auth as ui_auth
@@ -93,6 +93,12 @@ router = APIRouter(prefix="/ui", route_class=UIRoute, include_in_schema=False)
 def _settings(request: Request) -> Settings:
     s: Settings = request.app.state.settings
     return s
+
+
+def _now(request: Request) -> datetime:
+    """The app's clock (tests move it instead of sleeping), as the API's status answers read it."""
+    now: datetime = request.app.state.lifecycle.clock.now()
+    return now
 
 
 def _session_token(request: Request) -> str | None:
@@ -291,7 +297,7 @@ def certificates(request: Request) -> Response:
     page = _int_param(request, "page", 1, 1, 10**9)
     with Session(request.app.state.read_engine) as s:
         result = queries.certificate_page(s.connection(), robot_id=robot, mission_id=mission, status=status,
-                                          page=page, per_page=per_page)
+                                          page=page, per_page=per_page, now=_now(request))
     filters = {k: v for k, v in (("robot", robot), ("mission", mission), ("status", status)) if v}
     if per_page != PER_PAGE_DEFAULT:
         filters["per_page"] = str(per_page)
@@ -315,7 +321,7 @@ def status_feed(request: Request) -> Response:
                             status_code=403)
     ids = [i for i in request.query_params.get("ids", "").split(",") if i][:500]
     with Session(request.app.state.read_engine) as s:
-        return JSONResponse({"statuses": queries.statuses(s.connection(), ids)},
+        return JSONResponse({"statuses": queries.statuses(s.connection(), ids, now=_now(request))},
                             headers={"Cache-Control": "no-store"})
 
 
@@ -324,7 +330,7 @@ def certificate(cert_id: str, request: Request) -> Response:
     """One certificate: Gantt, demand, robustness, Wilson, history, SMT-LIB2, revoke and recertify."""
     p = signed_in(request)
     _known_params(request, "lanes", "done")
-    view: queries.CertificateView = _read(request, queries.certificate_view, cert_id)
+    view: queries.CertificateView = _read(request, queries.certificate_view, cert_id, now=_now(request))
     n_jobs = len(view.jobs)
     first = _int_param(request, "lanes", 0, 0, max(0, n_jobs - 1))
     lanes = view.jobs[first:first + GANTT_LANES]
@@ -376,9 +382,7 @@ async def revoke(cert_id: str, request: Request) -> Response:
     comment = str(form.get("comment") or "").strip() or None
     if comment is not None and len(comment) > 1000:
         raise errors.InvalidInput("comment must be at most 1000 characters", field="comment")
-    state = request.app.state
-    with Session(state.read_engine, expire_on_commit=False) as rs, Session(state.engine, expire_on_commit=False) as ws:
-        await run_in_threadpool(queries.revoke, rs, ws, cert_id, comment, state.keystore, state.settings.status_ttl_s)
+    await run_in_threadpool(queries.revoke, request.app.state.lifecycle, cert_id, comment)
     return RedirectResponse(f"/ui/certificates/{quote(cert_id)}?done=revoked", status_code=303)
 
 
@@ -387,15 +391,10 @@ async def recertify(cert_id: str, request: Request) -> Response:
     """The recertify button (fleet): the same job set through the gate; the new certificate supersedes this one."""
     p = signed_in(request, "fleet")
     await _checked_form(request, p)
-    state = request.app.state
-    settings = _settings(request)
-    with Session(state.read_engine, expire_on_commit=False) as rs, Session(state.engine, expire_on_commit=False) as ws:
-        answer = await run_in_threadpool(functools.partial(
-            queries.recertify, rs, ws, state.keystore, cert_id, max_jobs=settings.max_jobs,
-            opts=gate_options(settings), ca_name=settings.ca_name))
-    if answer.status_code == 201:
-        new_id = answer.body["certificate"]["id"]
-        return RedirectResponse(f"/ui/certificates/{quote(new_id)}?done=recertified", status_code=303)
+    outcome = await run_in_threadpool(queries.recertify, request.app.state.lifecycle, cert_id)
+    if outcome.certificate_id is not None:
+        return RedirectResponse(f"/ui/certificates/{quote(outcome.certificate_id)}?done=recertified",
+                                status_code=303)
     return render(request, "error.html", status_code=409, principal=p, status=409, code="rejected",
                   message="the gate rejected the job set on recertification; open the repair page with this mission",
                   field="jobs")
@@ -444,7 +443,8 @@ async def repair_check(request: Request) -> Response:
     text = str(form.get("file") or form.get("mission") or "")
     action = str(form.get("action") or "check")
     settings = _settings(request)
-    opts = gate_options(settings)
+    lifecycle = request.app.state.lifecycle
+    opts = lifecycle.gate
     applied = None
     try:
         if action == "apply":
@@ -455,14 +455,10 @@ async def repair_check(request: Request) -> Response:
                                                              max_jobs=settings.max_jobs, opts=opts))
             applied = raw
         elif action == "admit":
-            state = request.app.state
-            with Session(state.engine, expire_on_commit=False) as ws:
-                answer = await run_in_threadpool(functools.partial(
-                    queries.admit_mission, ws, state.keystore, text, max_jobs=settings.max_jobs, opts=opts,
-                    ca_name=settings.ca_name))
-            if answer.status_code == 201:
-                new_id = answer.body["certificate"]["id"]
-                return RedirectResponse(f"/ui/certificates/{quote(new_id)}?done=admitted", status_code=303)
+            outcome = await run_in_threadpool(queries.admit_mission, lifecycle, text)
+            if outcome.certificate_id is not None:
+                return RedirectResponse(f"/ui/certificates/{quote(outcome.certificate_id)}?done=admitted",
+                                        status_code=303)
         elif action != "check":
             raise errors.InvalidInput("action must be check, apply or admit", field="action")
         check = await run_in_threadpool(functools.partial(queries.check_mission, text, max_jobs=settings.max_jobs,
