@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import Text
+from sqlalchemy import Index, Text
 from sqlmodel import Field, SQLModel
 
 
@@ -26,6 +26,7 @@ class ApiToken(SQLModel, table=True):
 
 class Certificate(SQLModel, table=True):
     __tablename__ = "certificates"
+    __table_args__ = (Index("ix_certificates_issued_at", "issued_at", "id", "expires_at"),)  # migration 0006
 
     id: str = Field(primary_key=True)
     robot_id: str = Field(index=True)

@@ -53,3 +53,18 @@ def test_page_applies_expiry_with_an_injected_clock(client, auth, cases) -> None
                                         now=later).total == 0
         assert queries.statuses(conn, [cid, "cert_unknown"], now=later) == {
             cid: {"status": "expired", "reason": "expired", "property_id": None, "since": expired.rows[0].since}}
+
+
+def test_certificate_pages_walk_the_issue_order_index(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'v.db'}"
+    upgrade(url)
+    engine = make_engine(url, begin="DEFERRED")
+    try:
+        with engine.connect() as conn:
+            plan = conn.exec_driver_sql(
+                "EXPLAIN QUERY PLAN SELECT c.id FROM certificates c LEFT JOIN certificate_status s "
+                "ON s.certificate_id = c.id ORDER BY c.issued_at DESC, c.id DESC LIMIT 50").fetchall()
+            text = " ".join(str(r) for r in plan)
+            assert "ix_certificates_issued_at" in text and "TEMP B-TREE" not in text
+    finally:
+        engine.dispose()
