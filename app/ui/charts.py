@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from decimal import Decimal
 from html import escape
 
+import numpy as np
+
 from app.gate.model import Job, JobSet
 
 # Geometry shared by the time charts (pixels of the SVG user space; the SVG scales with the page).
@@ -46,11 +48,12 @@ def dec_text(v: Decimal | int) -> str:
     """Canonical decimal text (plain notation, no trailing zeros), as the certificate writes numbers."""
     if isinstance(v, int):
         return str(v)
-    n = v.normalize()
-    text = format(n, "f")
+    text = str(v)
+    if "E" in text or "e" in text:
+        text = format(v.normalize(), "f")
     if "." in text:
         text = text.rstrip("0").rstrip(".")
-    return "0" if text in ("-0", "") else text
+    return "0" if text in ("-0", "", "-") else text
 
 
 def _attr(v: object) -> str:
@@ -306,13 +309,33 @@ class _MinTree:
         return (best[0] + self.lazy[k], best[1]) if best[1] >= 0 else best
 
 
-def critical_windows(jobs: Sequence[GanttJob]) -> list[DemandWindow]:
+class _ArrayColumns:
+    """The same two operations on a numpy int64 array: O(m) each, but in C (used while sums cannot overflow)."""
+
+    def __init__(self, values: Sequence[int]) -> None:
+        self.v = np.array(values, dtype=np.int64)
+
+    def add(self, start: int, v: int) -> None:
+        self.v[start:] += v
+
+    def suffix_min(self, start: int) -> tuple[int, int]:
+        seg = self.v[start:]
+        i = int(np.argmin(seg))          # the first minimum: the leftmost t2
+        return int(seg[i]), start + i
+
+
+_INT64_SAFE = 2**62
+
+
+def critical_windows(jobs: Sequence[GanttJob], *, method: str = "auto") -> list[DemandWindow]:
     """For every distinct release t1, the window [t1, t2] of least slack starting there (leftmost t2).
 
     These row minima are the windows the Processor Demand Criterion is decided on: the job set is feasible
     iff none lies above `demand = length` (SPEC §2), and the least of them is the tightest window.
-    O(n log n): releases are swept from the latest down, each job adding its WCET to every deadline column at
-    or after its own deadline; a row's answer is the least `t2 - demand` over columns holding a job.
+    Releases are swept from the latest down, each job adding its WCET to every deadline column at or after its
+    own deadline; a row's answer is the least `t2 - demand` over columns holding a job. `method`: "tree" (a
+    lazy segment tree on Python integers, O(n log n)), "array" (numpy int64, O(n·m) in C: faster up to
+    thousands of jobs, used only when no sum can overflow), or "auto" (array when it is exact, else tree).
     """
     if not jobs:
         return []
@@ -320,7 +343,12 @@ def critical_windows(jobs: Sequence[GanttJob]) -> list[DemandWindow]:
     r, c, d = js.r, js.c, js.d
     cols = sorted(set(d))
     col = {v: i for i, v in enumerate(cols)}
-    tree = _MinTree(cols)
+    fits = max(max(map(abs, d)), max(map(abs, r))) + sum(c) < _INT64_SAFE
+    if method == "auto":
+        method = "array" if fits else "tree"
+    if method == "array" and not fits:
+        raise ValueError("these values overflow int64: use the tree")
+    columns: _MinTree | _ArrayColumns = _ArrayColumns(cols) if method == "array" else _MinTree(cols)
     order = sorted(range(len(r)), key=lambda i: -r[i])
     out: list[DemandWindow] = []
     least_col = len(cols)
@@ -329,10 +357,10 @@ def critical_windows(jobs: Sequence[GanttJob]) -> list[DemandWindow]:
         t1 = r[order[k]]
         while k < len(order) and r[order[k]] == t1:
             j = order[k]
-            tree.add(col[d[j]], -c[j])
+            columns.add(col[d[j]], -c[j])
             least_col = min(least_col, col[d[j]])
             k += 1
-        value, at = tree.suffix_min(least_col)
+        value, at = columns.suffix_min(least_col)
         t2 = cols[at]
         slack = value - t1
         out.append(DemandWindow(js.dec(t1), js.dec(t2), js.dec(t2 - t1 - slack)))

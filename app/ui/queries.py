@@ -334,7 +334,8 @@ def _evidence_series(conn: Connection, cert_id: str, payload: Mapping[str, Any],
 def certificate_view(session: Session, cert_id: str, now: datetime | None = None) -> CertificateView:
     """The certificate page's data: payload, status, history, chart inputs, evidence series, SMT head."""
     row = certificates.get(session, cert_id)
-    payload = jsonio.loads(row.payload_json)
+    # The CA's own signed payload: exact decimals, no need for the request parser's hostile-input checks.
+    payload = json.loads(row.payload_json, parse_float=Decimal)
     conn = session.connection()
     status = read_status(conn, cert_id, now or _utcnow())
     sched = (payload.get("properties") or {}).get("schedulability") or {}

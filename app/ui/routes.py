@@ -357,7 +357,11 @@ def certificate(cert_id: str, request: Request) -> Response:
     wilson = [(ps, Markup(charts.wilson_svg(ps.steps, ps.bound, title=f"failure rate of {ps.id}")))
               for ps in view.probabilistic]
     pages = [(i, f"/ui/certificates/{quote(cert_id)}?lanes={i}") for i in range(0, n_jobs, GANTT_LANES)]
-    return render(request, "certificate.html", principal=p, v=view, rows_max=queries.CRITICAL_WINDOWS_MAX_JOBS, gantt=Markup(gantt), demand=Markup(demand),
+    sched_jobs = view.payload["properties"]["schedulability"]["jobs"][first:first + GANTT_LANES]
+    job_rows = [(j["id"], *(charts.dec_text(j[k]) if k in j else "" for k in
+                            ("release", "wcet", "deadline", "finish", "slack", "wcet_margin"))) for j in sched_jobs]
+    return render(request, "certificate.html", principal=p, v=view, rows_max=queries.CRITICAL_WINDOWS_MAX_JOBS,
+                  job_rows=job_rows, n_rows=len({j.release for j in view.jobs}), gantt=Markup(gantt), demand=Markup(demand),
                   robustness=robustness, wilson=wilson, lane_first=first, lane_pages=pages, lanes=GANTT_LANES,
                   done=request.query_params.get("done"), proofs=_has_log(request))
 

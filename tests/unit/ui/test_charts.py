@@ -6,6 +6,7 @@ import re
 import xml.etree.ElementTree as ET
 from decimal import Decimal
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -56,8 +57,18 @@ job_st = st.tuples(st.integers(0, 20), st.integers(0, 8), st.integers(0, 15))
 @given(st.lists(job_st, min_size=1, max_size=9))
 def test_critical_windows_match_brute_force(rows: list[tuple[int, int, int]]) -> None:
     jobs = [GanttJob(f"j{i}", D(r) / 4, D(c) / 4, D(r + dd) / 4) for i, (r, c, dd) in enumerate(rows)]
-    got = [(w.t1, w.t2, w.demand) for w in charts.critical_windows(jobs)]
-    assert got == brute_rows(jobs)
+    want = brute_rows(jobs)
+    for method in ("tree", "array"):
+        assert [(w.t1, w.t2, w.demand) for w in charts.critical_windows(jobs, method=method)] == want
+
+
+def test_critical_windows_beyond_int64_use_the_tree() -> None:
+    big = D("999999999999.999999")  # 18 significant digits: scaled by 10^6 the sums pass 2^62
+    jobs = [GanttJob(f"j{i}", D(0), big, big * 4) for i in range(4)]
+    with pytest.raises(ValueError, match="overflow"):
+        charts.critical_windows(jobs, method="array")
+    [w] = charts.critical_windows(jobs)
+    assert (w.t1, w.t2, w.demand) == (D(0), big * 4, big * 4)
 
 
 def test_gantt_one_bar_per_piece_at_the_scale() -> None:
