@@ -505,6 +505,12 @@ def log_page(request: Request) -> Response:
     return render(request, "log.html", principal=p, s=summary, proofs=_has_log(request))
 
 
+@router.get("/{path:path}")
+def not_found(path: str, request: Request) -> Response:
+    """Any other /ui/ path: an HTML 404 (the API's JSON 404 is for /v1/)."""
+    raise errors.NotFound(f"no dashboard page /ui/{path[:200]}", field="path")
+
+
 def install(app: FastAPI) -> None:
     """Serve the dashboard from `app` (one line in create_app)."""
     app.include_router(router)

@@ -258,3 +258,23 @@ def test_wilson_interval_of_a_probabilistic_property(client: Client, fleet: str,
     assert (Decimal(final.group(2)), Decimal(final.group(3))) == (lo.normalize(), hi.normalize())
     assert final.group(1) == ("over" if lo > Decimal(str(prob["bound"])) else "open")
     assert "10 failures in 40 trials" in page.text
+
+
+def test_unknown_dashboard_paths_are_html_404(client: Client) -> None:
+    r = client.get("/ui/nowhere/<script>")
+    assert r.status_code == 404 and r.headers["content-type"].startswith("text/html")
+    assert "<script>" not in r.text and "&lt;script&gt;" in r.text
+
+
+def test_the_cookie_is_secure_over_https(settings: Any) -> None:
+    from sqlmodel import Session
+
+    from app.auth import create_token
+    from app.main import create_app
+
+    with TestClient(create_app(settings), base_url="https://127.0.0.1") as c:
+        with Session(c.app.state.engine) as s:  # type: ignore[attr-defined]
+            token, _ = create_token(s, "fleet")
+        r = sign_in(c, token)
+        cookie = [v for k, v in r.headers.multi_items() if k == "set-cookie" and v.startswith(SESSION_COOKIE)][0]
+        assert "Secure" in cookie and "HttpOnly" in cookie
