@@ -22,6 +22,7 @@ from html import escape
 import numpy as np
 
 from app.gate.model import Job, JobSet
+from app.numbers import EXACT
 
 # Geometry shared by the time charts (pixels of the SVG user space; the SVG scales with the page).
 PLOT_LEFT = 150
@@ -199,7 +200,7 @@ def gantt_svg(jobs: Sequence[GanttJob], pieces: Iterable[GanttPiece], *, bands: 
             cls, lo, hi = ("slack", xf, xd) if j.finish <= j.deadline else ("late", xd, xf)
             out.append(f'<rect class="{cls}" x="{_n(lo)}" y="{_n(y + 2)}" width="{_n(hi - lo)}" '
                        f'height="{lane - 4}" data-job="{_attr(j.id)}"><title>{escape(j.id)}: '
-                       f'{"slack" if cls == "slack" else "late by"} {dec_text(abs(j.deadline - j.finish))} s'
+                       f'{"slack" if cls == "slack" else "late by"} {dec_text(abs(EXACT.subtract(j.deadline, j.finish)))} s'
                        '</title></rect>')
         xr = scale.x(j.release)
         tri = min(5.0, lane / 3)
@@ -248,11 +249,11 @@ class DemandWindow:
 
     @property
     def length(self) -> Decimal:
-        return self.t2 - self.t1
+        return EXACT.subtract(self.t2, self.t1)
 
     @property
     def slack(self) -> Decimal:
-        return self.t2 - self.t1 - self.demand
+        return EXACT.subtract(self.length, self.demand)
 
 
 _BIG = 10**80  # beyond any scaled value or demand a mission can hold (SPEC §1 limits)
@@ -350,6 +351,11 @@ def critical_windows(jobs: Sequence[GanttJob], *, method: str = "auto") -> list[
         raise ValueError("these values overflow int64: use the tree")
     columns: _MinTree | _ArrayColumns = _ArrayColumns(cols) if method == "array" else _MinTree(cols)
     order = sorted(range(len(r)), key=lambda i: -r[i])
+    places = -js.places
+
+    def back(v: int) -> Decimal:  # exact: a power-of-ten scale only moves the exponent
+        return Decimal(int(v)).scaleb(places, EXACT)
+
     out: list[DemandWindow] = []
     least_col = len(cols)
     k = 0
@@ -363,7 +369,7 @@ def critical_windows(jobs: Sequence[GanttJob], *, method: str = "auto") -> list[
         value, at = columns.suffix_min(least_col)
         t2 = cols[at]
         slack = value - t1
-        out.append(DemandWindow(js.dec(t1), js.dec(t2), js.dec(t2 - t1 - slack)))
+        out.append(DemandWindow(back(t1), back(t2), back(t2 - t1 - slack)))
     out.reverse()
     return out
 
@@ -375,7 +381,7 @@ def demand_curve(jobs: Sequence[GanttJob], t1: Decimal) -> list[DemandWindow]:
     out: list[DemandWindow] = []
     acc = Decimal(0)
     for k, j in enumerate(held):
-        acc += j.wcet
+        acc = EXACT.add(acc, j.wcet)
         if k + 1 == len(held) or held[k + 1].deadline != j.deadline:
             out.append(DemandWindow(t1, j.deadline, acc))
     return out

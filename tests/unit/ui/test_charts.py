@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 import xml.etree.ElementTree as ET
-from decimal import Decimal
+from decimal import Decimal, localcontext
 
 import pytest
 from hypothesis import given, settings
@@ -24,6 +24,12 @@ def parse(svg: str) -> ET.Element:
 
 def brute_rows(jobs: list[GanttJob]) -> list[tuple[Decimal, Decimal, Decimal]]:
     """Every window, by definition (SPEC §2): per release, the least-slack window holding a job (leftmost t2)."""
+    with localcontext() as ctx:
+        ctx.prec = 200  # exact for every value these tests build
+        return _brute_rows(jobs)
+
+
+def _brute_rows(jobs: list[GanttJob]) -> list[tuple[Decimal, Decimal, Decimal]]:
     out = []
     for t1 in sorted({j.release for j in jobs}):
         best = None
@@ -185,3 +191,13 @@ def test_thin_staircase_keeps_the_least_slack_step_and_the_end() -> None:
     thin = charts.thin_staircase(curve, 100)
     assert len(thin) <= 102 and curve[1234] in thin and thin[-1] == curve[-1]
     assert [w.t2 for w in thin] == sorted(w.t2 for w in thin)
+
+
+def test_critical_windows_stay_exact_with_many_digits() -> None:
+    tiny = D("0." + "0" * 39 + "1")                  # 40 decimal places: scaled values of 52 digits
+    big = D("999999999999." + "0" * 39 + "1")
+    jobs = [GanttJob("a", D(0), big, D("999999999999.5")), GanttJob("b", tiny, tiny, D(1))]
+    got = [(w.t1, w.t2, w.demand) for w in charts.critical_windows(jobs)]
+    assert got == brute_rows(jobs)
+    assert got[0][2] == D("999999999999." + "0" * 39 + "2")
+    assert charts.critical_windows(jobs)[0].slack == D("0.4" + "9" * 38 + "8")
