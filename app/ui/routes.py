@@ -441,11 +441,13 @@ def repair_form(request: Request) -> Response:
 
 @router.post("/repair")
 async def repair_check(request: Request) -> Response:
-    """Check (action=check), apply hint N (action=apply, hint=N) or admit (action=admit) the mission."""
+    """Check (action=check), apply hint N (apply=N, or action=apply and hint=N) or admit (action=admit)."""
     p = signed_in(request, "fleet")
     form = await _checked_form(request, p)
     text = str(form.get("file") or form.get("mission") or "")
     action = str(form.get("action") or "check")
+    if "apply" in form:  # a hint's Apply button submits the mission form with the hint's number
+        action, form["hint"] = "apply", form["apply"]
     settings = _settings(request)
     lifecycle = request.app.state.lifecycle
     opts = lifecycle.gate

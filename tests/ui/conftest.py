@@ -13,10 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlmodel import Session
 
-from app.auth import create_token
-from app.db import make_engine
 from app.localserver import LocalServer
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
@@ -52,17 +49,6 @@ def ui_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalServer]
         yield srv
     finally:
         srv.stop()
-
-
-def token_for(srv: LocalServer, role: str, robot_id: str | None = None) -> str:
-    """A token in the server's database, created in-process (a `veriros token create` costs a second each)."""
-    engine = make_engine(f"sqlite:///{(srv.data_dir / 'veriros.db').resolve()}")
-    try:
-        with Session(engine) as s:
-            token, _ = create_token(s, role, robot_id)
-    finally:
-        engine.dispose()
-    return token
 
 
 @pytest.fixture(scope="session")

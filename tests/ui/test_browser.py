@@ -19,7 +19,7 @@ import pytest
 
 from app.localserver import LocalServer
 from app.ui import charts
-from tests.ui.conftest import token_for
+from tests.ui.support import token_for
 
 CASES: dict[str, Any] = json.loads((Path(__file__).resolve().parents[2] / "app" / "paper_cases.json")
                                    .read_text())["cases"]

@@ -179,7 +179,8 @@ def test_repair_shows_violations_applies_a_hint_and_admits(client: Client, fleet
     r = client.post("/ui/repair", data={"csrf": csrf_for(fleet), "mission": text, "action": "check"})
     assert r.status_code == 200 and "INFEASIBLE" in r.text and 'class="band violated"' in r.text
     assert "deficit <strong>2.4 s</strong>" in r.text
-    r = client.post("/ui/repair", data={"csrf": csrf_for(fleet), "mission": text, "action": "apply", "hint": "0"})
+    assert r.text.count("case-b") == 1  # the hints' buttons submit the one mission form, not copies of it
+    r = client.post("/ui/repair", data={"csrf": csrf_for(fleet), "mission": text, "apply": "0"})
     assert r.status_code == 200 and "FEASIBLE" in r.text and "INFEASIBLE" not in r.text
     fixed = re.search(r'<textarea id="mission"[^>]*>(.*?)</textarea>', r.text, re.S).group(1)  # type: ignore[union-attr]
     import html
