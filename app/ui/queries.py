@@ -30,6 +30,7 @@ from app.gate.model import Job, JobSet
 from app.gate.service import Admitted, GateOptions, Rejected
 from app.ledger import repository as repo
 from app.ledger.documents import verify_ledger
+from app.ledger.hashing import format_recorded_at
 from app.ledger.models import StatusView
 from app.ledger.status import read_status
 from app.policy import rules
@@ -114,7 +115,8 @@ def certificate_page(conn: Connection, *, robot_id: str | None, mission_id: str 
     for r in conn.exec_driver_sql(sql, _positional(sql, params2)).fetchall():
         exp = _parse_db(r[8])
         st, reason, pid = rules.effective_status(r[3], r[4], r[5], exp, now)
-        rows.append(CertRow(r[0], r[1], r[2], st, reason, pid, r[6], _parse_db(r[7]).strftime("%Y-%m-%d %H:%M:%S"),
+        since = format_recorded_at(exp) if st == rules.EXPIRED else r[6]
+        rows.append(CertRow(r[0], r[1], r[2], st, reason, pid, since, _parse_db(r[7]).strftime("%Y-%m-%d %H:%M:%S"),
                             None if r[9] is None else str(r[9]), r[10]))
     return CertPage(rows, total, page, per_page)
 
@@ -155,8 +157,10 @@ def statuses(conn: Connection, cert_ids: Sequence[str], now: datetime | None = N
             "SELECT c.id, COALESCE(s.status, 'valid'), s.reason, s.property_id, s.since, c.expires_at "
             f"FROM certificates c LEFT JOIN certificate_status s ON s.certificate_id = c.id WHERE c.id IN ({marks})",
             tuple(ids)).fetchall():
-        st, reason, pid = rules.effective_status(r[1], r[2], r[3], _parse_db(r[5]), now)
-        out[r[0]] = {"status": st, "reason": reason, "property_id": pid, "since": r[4]}
+        exp = _parse_db(r[5])
+        st, reason, pid = rules.effective_status(r[1], r[2], r[3], exp, now)
+        since = format_recorded_at(exp) if st == rules.EXPIRED else r[4]
+        out[r[0]] = {"status": st, "reason": reason, "property_id": pid, "since": since}
     return out
 
 

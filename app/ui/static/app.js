@@ -28,6 +28,11 @@
             (note.getAttribute("data-live-note") ? " " + note.getAttribute("data-live-note") : "");
         }
       });
+      document.querySelectorAll("[data-since-of]").forEach(function (cell) {
+        if (cell.getAttribute("data-since-of") === id && s.since) {
+          cell.textContent = s.since.slice(0, 19).replace("T", " ");
+        }
+      });
       document.querySelectorAll("[data-reason-of]").forEach(function (cell) {
         if (cell.getAttribute("data-reason-of") !== id || cell.tagName !== "TD") { return; }
         cell.textContent = (s.reason || "") + (s.property_id ? " (" + s.property_id + ")" : "");

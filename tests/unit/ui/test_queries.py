@@ -49,6 +49,11 @@ def test_page_applies_expiry_with_an_injected_clock(client, auth, cases) -> None
         expired = queries.certificate_page(conn, robot_id=None, mission_id=None, status="expired", page=1,
                                            per_page=5, now=later)
         assert [(row.id, row.status, row.reason) for row in expired.rows] == [(cid, "expired", "expired")]
+        from app.certificates import repository
+        from app.ledger.hashing import format_recorded_at
+
+        expires_at = repository.get(s, cid).expires_at.replace(tzinfo=timezone.utc)
+        assert expired.rows[0].since == format_recorded_at(expires_at)  # an expired status began at expiry
         assert queries.certificate_page(conn, robot_id=None, mission_id=None, status="valid", page=1, per_page=5,
                                         now=later).total == 0
         assert queries.statuses(conn, [cid, "cert_unknown"], now=later) == {
