@@ -8,6 +8,7 @@ style of app/ledger/repository.py.
 
 from __future__ import annotations
 
+import importlib
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from app.ledger.models import StatusView
 from app.ledger.status import read_status
 from app.policy import rules
 from app.ui import charts
+from app.ui.notes import CheckpointView, NoteFormatError, parse_checkpoint
 
 STATUSES = ("valid", "degraded", "revoked", "expired")
 EVIDENCE_POINTS_MAX = 2000     # per property and chart; more are bucketed (lowest and highest per bucket)
@@ -397,6 +399,54 @@ def ledger_summary(conn: Connection) -> LedgerSummary:
     h = repo.head(conn)
     v = verify_ledger(conn).to_dict()
     return LedgerSummary(h.seq, h.hash, int(v["entries"]), bool(v["ok"]), v["first_bad_seq"])
+
+
+@dataclass(frozen=True)
+class TransparencyView:
+    """The transparency log as the log page shows it (SPEC §13): checkpoint, signatures, witnesses."""
+
+    checkpoint: CheckpointView | None
+    note: str | None
+    created_at: str | None
+    age_s: float | None
+    tree_size: int | None
+    problem: str | None
+    witnesses: list[dict[str, Any]]
+    verifier_key: str | None
+
+
+def transparency_view(conn: Connection, tlog: Any, now: datetime) -> TransparencyView | None:
+    """The log's latest checkpoint and witness states, or None on a server without a transparency log.
+
+    The log (app/transparency, SPEC §13) is looked up at run time: the dashboard serves servers with and
+    without it, and only reads what the log itself reports (`latest` checkpoint, its readiness checks).
+    """
+    if tlog is None:
+        return None
+    checkpoints = importlib.import_module("app.transparency.checkpoints")
+    cp = checkpoints.latest(conn)
+    check = tlog.checkpoint_check().detail if hasattr(tlog, "checkpoint_check") else {}
+    witness = tlog.witness_check().detail if hasattr(tlog, "witness_check") else {}
+    view = None
+    if cp is not None:
+        try:
+            view = parse_checkpoint(cp.note)
+        except NoteFormatError:
+            view = None
+    created = None if cp is None else datetime.fromtimestamp(cp.created_ms / 1000, timezone.utc)
+    return TransparencyView(view, None if cp is None else cp.note,
+                            None if created is None else format_recorded_at(created),
+                            None if created is None else max(0.0, (now - created).total_seconds()),
+                            check.get("tree_size"), check.get("problem"), list(witness.get("witnesses") or []),
+                            getattr(tlog, "verifier_key", None))
+
+
+def published_size(conn: Connection, tlog: Any) -> int | None:
+    """The size of the latest checkpoint (entries up to it have inclusion proofs), or None without a log."""
+    if tlog is None:
+        return None
+    cp = importlib.import_module("app.transparency.checkpoints").latest(conn)
+    return None if cp is None else int(cp.size)
 
 
 # ------------------------------------------------------------------------------------------------ missions

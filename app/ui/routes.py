@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Coroutine
-from datetime import datetime
+from datetime import datetime, timezone
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ ROLE_NAMES = {"admin": "admin", "fleet": "fleet manager", "auditor": "auditor"}
 env = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]),
                   trim_blocks=True, lstrip_blocks=True)
 env.filters["dec"] = charts.dec_text
+env.filters["utc"] = lambda ts: datetime.fromtimestamp(int(ts), timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 env.globals["quote"] = quote
 
 # Pages are same-origin only: no inline script, no frames, nothing from another host (SPEC §15: no CDN).
@@ -477,19 +478,21 @@ async def repair_check(request: Request) -> Response:
 # ------------------------------------------------------------------------------------------------ ledger and log
 
 
-@router.get("/ledger/{seq}")
-def ledger_entry(seq: int, request: Request) -> Response:
+@router.get("/ledger/{seq_text}")
+def ledger_entry(seq_text: str, request: Request) -> Response:
     """One ledger entry with its hash and the previous one (linked from a certificate's status history)."""
     p = signed_in(request)
-    if not 1 <= seq <= 2**63 - 1:
-        raise errors.InvalidInput("seq must be a ledger sequence number (from 1)", field="seq")
+    if not seq_text.isdigit() or not 1 <= int(seq_text) <= 2**63 - 1:
+        raise errors.InvalidInput(f"seq must be a ledger sequence number from 1 (got {seq_text[:40]!r})", field="seq")
+    seq = int(seq_text)
     with Session(request.app.state.read_engine) as s:
         entry = queries.ledger_entry(s.connection(), seq)
-    if entry.certificate_id is None and not p.has("auditor"):
-        # A certificate's own entries are what fleet already reads through the API (its evidence, its status);
-        # entries of no certificate are the CA-wide ledger, which the API shows to auditors only.
-        raise errors.Forbidden("this entry belongs to no certificate: the whole ledger is for auditors")
-    return render(request, "entry.html", principal=p, e=entry, proofs=_has_log(request))
+        if entry.certificate_id is None and not p.has("auditor"):
+            # A certificate's own entries are what fleet already reads through the API (its evidence, its
+            # status); entries of no certificate are the CA-wide ledger, which the API shows to auditors only.
+            raise errors.Forbidden("this entry belongs to no certificate: the whole ledger is for auditors")
+        size = queries.published_size(s.connection(), getattr(request.app.state, "tlog", None))
+    return render(request, "entry.html", principal=p, e=entry, proofs=_has_log(request), log_size=size)
 
 
 def _has_log(request: Request) -> bool:
@@ -504,7 +507,8 @@ def log_page(request: Request) -> Response:
     _known_params(request)
     with Session(request.app.state.read_engine) as s:
         summary = queries.ledger_summary(s.connection())
-    return render(request, "log.html", principal=p, s=summary, proofs=_has_log(request))
+        log = queries.transparency_view(s.connection(), getattr(request.app.state, "tlog", None), _now(request))
+    return render(request, "log.html", principal=p, s=summary, proofs=_has_log(request), log=log, now=_now(request))
 
 
 @router.get("/{path:path}")
