@@ -496,8 +496,8 @@ def ledger_entry(seq_text: str, request: Request) -> Response:
 
 
 def _has_log(request: Request) -> bool:
-    """Whether this server has the transparency log's proof API (SPEC §13)."""
-    return any(getattr(r, "path", "") == "/v1/log/proof/inclusion" for r in request.app.routes)
+    """Whether this server keeps the transparency log (SPEC §13) and so serves /v1/log/ and its proofs."""
+    return getattr(request.app.state, "tlog", None) is not None
 
 
 @router.get("/log")
