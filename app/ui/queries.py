@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from decimal import Decimal
@@ -415,16 +415,20 @@ class TransparencyView:
     verifier_key: str | None
 
 
-def transparency_view(conn: Connection, tlog: Any, now: datetime) -> TransparencyView | None:
+def _latest_checkpoint(conn: Connection) -> Any:
+    return importlib.import_module("app.transparency.checkpoints").latest(conn)
+
+
+def transparency_view(conn: Connection, tlog: Any, now: datetime,
+                      latest: Callable[[Connection], Any] = _latest_checkpoint) -> TransparencyView | None:
     """The log's latest checkpoint and witness states, or None on a server without a transparency log.
 
     The log (app/transparency, SPEC §13) is looked up at run time: the dashboard serves servers with and
-    without it, and only reads what the log itself reports (`latest` checkpoint, its readiness checks).
+    without it, and only reads what the log itself reports (its `latest` checkpoint, its readiness checks).
     """
     if tlog is None:
         return None
-    checkpoints = importlib.import_module("app.transparency.checkpoints")
-    cp = checkpoints.latest(conn)
+    cp = latest(conn)
     check = tlog.checkpoint_check().detail if hasattr(tlog, "checkpoint_check") else {}
     witness = tlog.witness_check().detail if hasattr(tlog, "witness_check") else {}
     view = None
@@ -445,7 +449,7 @@ def published_size(conn: Connection, tlog: Any) -> int | None:
     """The size of the latest checkpoint (entries up to it have inclusion proofs), or None without a log."""
     if tlog is None:
         return None
-    cp = importlib.import_module("app.transparency.checkpoints").latest(conn)
+    cp = _latest_checkpoint(conn)
     return None if cp is None else int(cp.size)
 
 

@@ -279,3 +279,31 @@ def test_the_cookie_is_secure_over_https(settings: Any) -> None:
         r = sign_in(c, token)
         cookie = [v for k, v in r.headers.multi_items() if k == "set-cookie" and v.startswith(SESSION_COOKIE)][0]
         assert "Secure" in cookie and "HttpOnly" in cookie
+
+
+def test_log_page_with_a_transparency_log(client: Client, fleet: str, auth: Callable[..., dict[str, str]],
+                                          cases: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    import base64
+    from datetime import datetime, timezone
+
+    from app.ui import queries
+    from app.ui.notes import parse_checkpoint
+
+    cid = admit(client, auth, cases["A"])
+    cosig = base64.b64encode(b"\x0a\x0b\x0c\x0d" + (1_800_000_000).to_bytes(8, "big") + b"c" * 64).decode()
+    sig = base64.b64encode(b"\x01\x02\x03\x04" + b"s" * 64).decode()
+    note = f"veriros-ca/x\n1\nroot=\n\n\u2014 veriros-ca/x {sig}\n\u2014 witness-one {cosig}\n"
+    view = queries.TransparencyView(parse_checkpoint(note), note, "2026-12-16T00:00:00Z", 2.0, 2, None,
+                                    [{"name": "witness-one", "url": "http://127.0.0.1:9", "size": 1,
+                                      "cosignature_age_s": 3.25, "refusals": 1, "errors": 0,
+                                      "last_problem": "409 size"}], "veriros-ca/x+01020304+AQ==")
+    monkeypatch.setattr(client.app.state, "tlog", object(), raising=False)  # type: ignore[attr-defined]
+    monkeypatch.setattr(queries, "transparency_view", lambda conn, tlog, now: view)
+    monkeypatch.setattr(queries, "published_size", lambda conn, tlog: 1)
+    page = client.get("/ui/log").text
+    assert "tree size <strong>1</strong> of 2 entries" in page and "witness-one" in page and "409 size" in page
+    assert "cosignature/v1" in page and "2027-01-15T08:00:00Z" in page  # the cosignature's own timestamp
+    entry = client.get("/ui/ledger/1").text
+    assert 'href="/v1/log/proof/inclusion?index=0&amp;size=1"' in entry
+    assert "inclusion proof" in client.get(f"/ui/certificates/{cid}").text
+    assert datetime.fromtimestamp(1_800_000_000, timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ") == "2027-01-15T08:00:00Z"

@@ -73,3 +73,44 @@ def test_certificate_pages_walk_the_issue_order_index(tmp_path: Path) -> None:
             assert "ix_certificates_issued_at" in text and "TEMP B-TREE" not in text
     finally:
         engine.dispose()
+
+
+def test_transparency_view_reads_what_the_log_reports() -> None:
+    import base64
+    from dataclasses import dataclass
+    from datetime import datetime, timezone
+    from typing import Any
+
+    @dataclass
+    class Check:
+        detail: dict[str, Any]
+
+    class FakeLog:
+        verifier_key = "origin+01020304+AQ=="
+
+        def checkpoint_check(self) -> Check:
+            return Check({"tree_size": 9, "checkpoint_size": 7, "problem": None})
+
+        def witness_check(self) -> Check:
+            return Check({"witnesses": [{"name": "w1", "url": "http://127.0.0.1:1", "size": 7,
+                                         "cosignature_age_s": 1.5, "refusals": 0, "errors": 0,
+                                         "last_problem": None}]})
+
+    @dataclass
+    class Stored:
+        size: int
+        note: str
+        created_ms: int
+
+    sig = base64.b64encode(b"\x01\x02\x03\x04" + b"s" * 64).decode()
+    cosig = base64.b64encode(b"\x0a\x0b\x0c\x0d" + (1_800_000_000).to_bytes(8, "big") + b"c" * 64).decode()
+    note = f"origin\n7\nroot=\n\n\u2014 origin {sig}\n\u2014 w1 {cosig}\n"
+    now = datetime.fromtimestamp(1_800_000_010, timezone.utc)
+    view = queries.transparency_view(None, FakeLog(), now,  # type: ignore[arg-type]
+                                     latest=lambda _c: Stored(7, note, 1_800_000_004_000))
+    assert view is not None and view.checkpoint is not None
+    assert (view.checkpoint.size, view.tree_size, view.age_s) == (7, 9, 6.0)
+    assert [s.age_s(now) for s in view.checkpoint.cosignatures] == [10]
+    assert view.witnesses[0]["name"] == "w1" and view.verifier_key == FakeLog.verifier_key
+    assert queries.transparency_view(None, None, now) is None  # type: ignore[arg-type]
+    assert queries.published_size(None, None) is None  # type: ignore[arg-type]
