@@ -171,6 +171,15 @@ def window_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
             "demand": js.dec(w.demand), "length": js.dec(w.t2 - w.t1), "deficit": js.dec(w.demand - (w.t2 - w.t1))}
 
 
+def violation_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
+    """A violated window on the wire: at most pdc.MAX_LISTED_JOBS ids, with the total (SPEC §17)."""
+    listed, total, truncated = w.listed_jobs()
+    ids = js.ids
+    return {"jobs": [ids[i] for i in listed], "jobs_total": total, "jobs_truncated": truncated,
+            "t1": js.dec(w.t1), "t2": js.dec(w.t2), "demand": js.dec(w.demand), "length": js.dec(w.t2 - w.t1),
+            "deficit": js.dec(w.demand - (w.t2 - w.t1))}
+
+
 def hint_json(h: Hint) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": h.kind}
     if h.job_id is not None:
@@ -212,7 +221,7 @@ def rejection_json(d: Rejected) -> dict[str, Any]:
     body: dict[str, Any] = {
         "decision": "rejected",
         "unsat_core": window_json(js, d.core),
-        "violations": [window_json(js, w) for w in d.analysis.violations],
+        "violations": [violation_json(js, w) for w in d.analysis.violations],
         "repair_hints": [hint_json(h) for h in d.repairs.hints],
         "plan": None if d.repairs.plan is None else [hint_json(h) for h in d.repairs.plan],
         "plan_reason": d.repairs.plan_reason,

@@ -139,6 +139,12 @@ class WindowOut(BaseModel):
     deficit: float
 
 
+class ViolationOut(WindowOut):
+    jobs: list[str] = Field(description="the window's jobs in request order, at most 1 000 (SPEC §17)")
+    jobs_total: int = Field(description="how many jobs the window holds")
+    jobs_truncated: bool = Field(description="true when `jobs` lists only the first 1 000 of them")
+
+
 class HintOut(BaseModel):
     kind: Literal["extend_deadline", "reduce_wcet", "advance_release", "extend_all_deadlines", "scale_wcets"]
     job_id: str | None = None
@@ -166,7 +172,7 @@ class AdmittedResponse(BaseModel):
 class RejectedResponse(BaseModel):
     decision: Literal["rejected"]
     unsat_core: WindowOut
-    violations: list[WindowOut]
+    violations: list[ViolationOut]
     repair_hints: list[HintOut]
     plan: list[HintOut] | None = None
     plan_reason: str | None = None

@@ -31,6 +31,7 @@ from operator import sub
 from app.gate.model import JobSet
 
 __all__ = [
+    "MAX_LISTED_JOBS",
     "Analysis",
     "Piece",
     "Window",
@@ -44,6 +45,10 @@ __all__ = [
 ]
 
 Ints = Sequence[int]
+
+# A violation lists at most this many of its jobs on the wire (SPEC §17): an overloaded 100 000-job set
+# would otherwise answer 100 windows x 100 000 ids. The UNSAT core and the SMT instance stay complete.
+MAX_LISTED_JOBS = 1000
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,11 @@ class Window:
     @property
     def deficit(self) -> int:
         return self.demand - (self.t2 - self.t1)
+
+    def listed_jobs(self, limit: int = MAX_LISTED_JOBS) -> tuple[tuple[int, ...], int, bool]:
+        """The first `limit` jobs in request order, how many the window holds, and whether some were left out."""
+        total = len(self.jobs)
+        return self.jobs[:limit], total, total > limit
 
 
 @dataclass(frozen=True)

@@ -431,3 +431,10 @@ def test_unsat_core_large_window() -> None:
     core = pdc.unsat_core(js, a)
     jobs = facts(js)
     assert list(core.jobs) == brute_core(jobs)
+
+
+def test_listed_jobs_caps_at_the_limit_in_request_order() -> None:
+    w = pdc.Window(0, 10, tuple(range(5)), 12)
+    assert w.listed_jobs(3) == ((0, 1, 2), 5, True)
+    assert w.listed_jobs(5) == ((0, 1, 2, 3, 4), 5, False)
+    assert pdc.MAX_LISTED_JOBS == 1000
