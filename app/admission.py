@@ -262,11 +262,20 @@ def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca
         "provenance": {"tool": "veriros", "version": app_pkg.__version__, "solver": decision.smt.solver,
                        "encoding": decision.smt.encoding, "smt_sha256": decision.smt.sha256,
                        "cert_quality": decision.cert_quality, "wcet_method": req.wcet_method,
-                       "check_ms": round(Decimal(decision.check_ms), 3)},
+                       "check_ms": round(Decimal(decision.check_ms), 3),
+                       **smt_provenance(decision)},
     }
     if supersedes is not None:
         payload["supersedes"] = supersedes
     return payload
+
+
+def smt_provenance(decision: Admitted) -> dict[str, Any]:
+    """The witness parts Z3 checked (byte ranges and hashes in the stored script), and why not `exact`."""
+    out: dict[str, Any] = {"smt_parts": [dict(part) for part in decision.smt.parts]}
+    if decision.cert_quality != "exact":
+        out["best_effort_reason"] = decision.smt.reason
+    return out
 
 
 def new_certificate_id() -> str:

@@ -18,6 +18,8 @@ class Settings(BaseSettings):
     max_jobs: int = Field(default=100_000, ge=1)
     smt_timeout_ms: int = Field(default=2000, ge=1)
     smt_seed: int = 0
+    gate_workers: int = Field(default=2, ge=0, le=64,
+                              description="Processes that check large witnesses with Z3 (0: in the API process).")
     max_hints: int = Field(default=50, ge=1)
     repair_iterations: int = Field(default=5, ge=1)
     status_ttl_s: int = Field(default=60, ge=1)

@@ -18,6 +18,7 @@ from app.api.routes import admissions, certificates, evidence, ledger, public, s
 from app.certs.keys import KeyStore
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
+from app.gate import parallel as gate_parallel
 from app.gate import smt
 from app.metrics import Metrics
 
@@ -113,6 +114,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
         keystore.ensure()
         app.state.keystore = keystore
         smt.warm_up()
+        gate_parallel.start(settings.gate_workers)  # Z3 worker processes, spawned in the background
         extras: list[Any] = []
         from app.ledger.service import StatusReader  # ledger hook (issue 3): fast status reads, closed on shutdown
 

@@ -22,7 +22,7 @@ No window is enumerated; every quantity comes from EDF runs (O(n log n)) and one
 from __future__ import annotations
 
 from bisect import bisect_left, bisect_right
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from heapq import heappop, heappush, heappushpop
 from itertools import accumulate
@@ -415,14 +415,23 @@ def exclusive_min_slack(js: JobSet) -> tuple[int | None, ...]:
     return tuple(out)
 
 
-def analyse(js: JobSet, *, max_violations: int = 100) -> Analysis:
-    """The full SPEC §2 analysis: feasibility, min_slack, tightest window, EDF witness, margins, violations."""
+ScheduleHook = Callable[[Sequence[int], Sequence[int], Sequence[int], Sequence[int], int], None]
+
+
+def analyse(js: JobSet, *, max_violations: int = 100, on_schedule: ScheduleHook | None = None) -> Analysis:
+    """The full SPEC §2 analysis: feasibility, min_slack, tightest window, EDF witness, margins, violations.
+
+    `on_schedule(finish, piece_jobs, piece_starts, piece_ends, min_slack)` is called as soon as the EDF
+    schedule is known, before the margins (the larger part of the work): the gate starts Z3 there.
+    """
     _check(js)
     r, c, d = js.r, js.c, js.d
     n = len(r)
     f, pj, ps, pe = _edf(r, c, d, True)
     slack = tuple(map(sub, d, f))
     low = min(slack)
+    if on_schedule is not None:
+        on_schedule(f, pj, ps, pe, low)
     margin = _margins(r, c, d, pj, ps, pe)
     if min(margin) != low:  # pragma: no cover - proved equal; a cheap guard on the proofs
         raise RuntimeError("pdc: EDF lateness and wcet margins disagree on min_slack")

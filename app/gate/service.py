@@ -10,10 +10,11 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from app.errors import InternalError
-from app.gate import pdc, repair, smt
+from app.gate import parallel, pdc, repair, smt, witness
 from app.gate.model import JobSet
 
 log = logging.getLogger("veriros.gate")
@@ -57,9 +58,18 @@ def _disagree(what: str, script: str) -> InternalError:
 def decide(js: JobSet, opts: GateOptions = GateOptions()) -> Admitted | Rejected:
     """Decide EDF feasibility of `js` exactly, confirmed by Z3."""
     started = time.perf_counter()
-    analysis = pdc.analyse(js)
+    pending: list[tuple[witness.Plan, parallel.Pending]] = []
+
+    def start_z3(finish: Sequence[int], pj: Sequence[int], ps: Sequence[int], pe: Sequence[int], low: int) -> None:
+        # Z3 starts on the witness parts (in worker processes for a large set) while the margins are computed
+        if low >= 0:
+            plan = witness.plan(js, finish, pj, ps, pe, low, seed=opts.seed)
+            pending.append((plan, parallel.submit(plan.parts, opts.timeout_ms)))
+
+    analysis = pdc.analyse(js, on_schedule=start_z3)
     if analysis.feasible:
-        outcome = smt.confirm_feasible(js, analysis, timeout_ms=opts.timeout_ms, seed=opts.seed)
+        plan, parts = pending[0]
+        outcome = witness.outcome(plan, parts.results(), started)
         if outcome.answer == "unsat":
             raise _disagree("direct: feasible, z3: unsat", outcome.script)
         quality = "exact" if outcome.answer == "sat" else "best_effort"

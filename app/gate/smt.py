@@ -1,16 +1,13 @@
 """The Z3 side of the gate (SPEC §3): SMT-LIB2 encodings, evaluation, UNSAT cores, and the naive baseline.
 
 Every instance is a standalone QF_LRA script with index-based symbols (`C_17`, `R_17`, `D_17`), each job's
-facts fixed by ONE tracked assertion `job_17`, and a comment block mapping indices to job ids. The exact
+facts fixed by ONE tracked assertion `job_17` (R and D only for the jobs that bound an encoded window), and a comment block mapping indices to job ids. The exact
 script text is what Z3 evaluates, what the certificate's `smt_sha256` covers, and what another solver
 (cvc5) re-checks. Answers are three-valued; anything but a clean `sat`/`unsat` is `unknown`.
 
 Encodings:
 
-* `witness` (confirms a feasible set): the EDF schedule's pieces, every job gets exactly C_i inside
-  [R_i, D_i - MS], pieces never overlap, and MS is the slack of the tightest window, whose jobs are
-  asserted to lie inside it. `sat` proves feasibility (MS >= 0) and min_slack = MS: a schedule in which
-  every job ends by d_i - MS gives every window slack >= MS, and the window has slack <= MS.
+* `witness` (confirms a feasible set): written and checked by app/gate/witness.py, in parts.
 * `violated-window` (confirms a rejection): the core's jobs and the PDC constraint of their window,
   "if these jobs lie in [R_a, D_b] then sum C <= D_b - R_a". `unsat` proves they lie in it and do not fit.
 """
@@ -31,20 +28,13 @@ import z3
 from app.gate.model import JobSet
 
 if TYPE_CHECKING:
-    from app.gate.pdc import Analysis, Window
+    from app.gate.pdc import Window
 
 Answer = Literal["sat", "unsat", "unknown"]
 
 ENCODING_WITNESS = "witness"
 ENCODING_VIOLATED_WINDOW = "violated-window"
 
-# The witness's piece boundaries are written as the EDF schedule's constants by default. Left free (two
-# real variables per piece, so Z3 has to find the schedule's times itself) the instance is as sound but
-# Z3 needs 1.5-2x as long (z3 5.4: 146 vs 92 ms at 1 000 jobs, 2.0 vs 1.1 s at 10 000; with unsat-core
-# tracking on, 13 s at 1 000). Both time out at 100 000 jobs, where parsing alone takes ~10 s.
-FREE_BOUNDARIES_DEFAULT = False
-
-_CHAIN_LINK = 1024  # boundaries per `(<= ...)` link of the non-overlap chain
 
 
 @dataclass(frozen=True)
@@ -59,6 +49,8 @@ class SmtOutcome:
     solver: str                 # "z3 <version>"
     elapsed_ms: float           # the whole call: building the script plus Z3
     build_ms: float = 0.0       # building the script alone
+    parts: tuple[dict[str, object], ...] = ()  # witness parts: byte range, sha256, jobs, answer (witness.py)
+    reason: str | None = None   # why the witness has this many parts, or why Z3 did not confirm it
 
 
 def solver_name() -> str:
@@ -81,6 +73,16 @@ def _lit(v: int, places: int) -> str:
             digits = "0" * (places + 1 - len(digits)) + digits
         text = digits[:-places] + "." + (digits[-places:].rstrip("0") or "0")
     return f"(- {text})" if neg else text
+
+
+def decimal_literal(v: int, places: int) -> str:
+    """A scaled integer as an exact SMT-LIB2 decimal (`3.6`, `10.0`, `(- 0.5)`)."""
+    return _lit(v, places)
+
+
+def id_comment(job_id: str) -> str:
+    """A job id as it appears in an instance's index -> id comment block."""
+    return _id_comment(job_id)
 
 
 def _id_comment(job_id: str) -> str:
@@ -160,62 +162,6 @@ def _sum(terms: Sequence[str]) -> str:
     if len(terms) == 1:
         return terms[0]
     return "(+ " + " ".join(terms) + ")"
-
-
-def witness_script(js: JobSet, analysis: Analysis, *, seed: int = 0,
-                   free_boundaries: bool = FREE_BOUNDARIES_DEFAULT) -> str:
-    """The `witness` instance for a set the direct algorithm found feasible (expected answer: sat)."""
-    n = len(js)
-    p = js.places
-    wjobs = tuple(sorted(set(analysis.tightest.jobs)))  # distinct, so their sum is <= the window's demand
-    a, b = _window_ends(js, wjobs)
-    min_slack = int(analysis.min_slack)
-    schedule = tuple(analysis.schedule)
-    pieces_of: list[list[int]] = [[] for _ in range(n)]
-    for k, piece in enumerate(schedule):
-        pieces_of[piece.job].append(k)
-    if free_boundaries:
-        starts = [f"S_{k}" for k in range(len(schedule))]
-        ends = [f"E_{k}" for k in range(len(schedule))]
-    else:
-        starts = [_lit(piece.start, p) for piece in schedule]
-        ends = [_lit(piece.end, p) for piece in schedule]
-
-    lines = _header(js, range(n), ENCODING_WITNESS, "sat (feasible, and min_slack = MS)", seed, [
-        f"jobs: {n}; EDF schedule pieces: {len(schedule)}; piece boundaries: "
-        + ("free variables S_k, E_k" if free_boundaries else "constants of the EDF schedule"),
-        f"tightest window: [R_{a}, D_{b}] holding {len(wjobs)} job(s); claimed min_slack: {_lit(min_slack, p)}",
-        "facts are named job_i; add (set-option :produce-unsat-cores true) to ask a solver for a core",
-    ], cores=False)
-    lines.extend(_facts(js, range(n)))
-
-    # MS is the tightest window's slack, and its jobs lie inside the window: min_slack <= MS.
-    lines.append("(declare-const MS Real)")
-    lines.append(f"(assert (= MS (- (- D_{b} R_{a}) {_sum([f'C_{k}' for k in wjobs])})))")
-    inside = _inside(a, b, wjobs)
-    if inside:
-        lines.append("(assert (and " + " ".join(inside) + "))")
-    lines.append(f"(assert (! (= MS {_lit(min_slack, p)}) :named min_slack_claim))")
-    lines.append("(assert (>= MS 0))")
-
-    # The schedule: pieces in time order never overlap (one chained <=, cut into overlapping links so no
-    # line is huge), and every job gets exactly C_i inside [R_i, D_i - MS]: every window's slack >= MS.
-    if free_boundaries:
-        lines.extend(f"(declare-const S_{k} Real)(declare-const E_{k} Real)" for k in range(len(schedule)))
-    chain = [x for k in range(len(schedule)) for x in (starts[k], ends[k])]
-    for lo in range(0, len(chain) - 1, _CHAIN_LINK):
-        lines.append("(assert (<= " + " ".join(chain[lo:lo + _CHAIN_LINK + 1]) + "))")
-    for i in range(n):
-        ks = pieces_of[i]
-        if ks:
-            work = _sum([f"(- {ends[k]} {starts[k]})" for k in ks])
-            lines.append(f"(assert (and (<= R_{i} {starts[ks[0]]}) (<= {ends[ks[-1]]} (- D_{i} MS))"
-                         f" (= C_{i} {work})))")
-        else:  # no piece: C_i = 0, and the job finishes at its release
-            lines.append(f"(assert (and (= C_{i} 0.0) (<= R_{i} (- D_{i} MS))))")
-    lines.append("(check-sat)")
-    lines.append("(exit)")
-    return "\n".join(lines) + "\n"
 
 
 def violated_window_script(js: JobSet, core: Window, *, seed: int = 0) -> str:
@@ -406,16 +352,6 @@ def _outcome(encoding: str, script: str, answer: Answer, core: tuple[int, ...] |
                       sha256=hashlib.sha256(script.encode("utf-8")).hexdigest(), core=core,
                       solver=solver_name(), elapsed_ms=(now - started) * 1000.0,
                       build_ms=(built - started) * 1000.0)
-
-
-def confirm_feasible(js: JobSet, analysis: Analysis, *, timeout_ms: int, seed: int = 0,
-                     free_boundaries: bool = FREE_BOUNDARIES_DEFAULT) -> SmtOutcome:
-    """Z3's check of the direct algorithm's feasible verdict and min_slack (`witness`; expect sat)."""
-    started = time.perf_counter()
-    script = witness_script(js, analysis, seed=seed, free_boundaries=free_boundaries)
-    built = time.perf_counter()
-    answer, _ = evaluate(script, timeout_ms=timeout_ms)
-    return _outcome(ENCODING_WITNESS, script, answer, None, started, built)
 
 
 def confirm_infeasible(js: JobSet, core: Window, *, timeout_ms: int, seed: int = 0) -> SmtOutcome:

@@ -20,7 +20,7 @@ import z3
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.gate import pdc, smt
+from app.gate import pdc, smt, witness
 from app.gate.model import Job, JobSet
 
 CASES: dict[str, Any] = json.loads((Path(__file__).resolve().parents[2] / "app" / "paper_cases.json").read_text(),
@@ -84,7 +84,7 @@ def check(js: JobSet, timeout_ms: int = TIMEOUT_MS) -> tuple[pdc.Analysis, smt.S
     """The gate's two Z3 calls as the service makes them."""
     analysis = pdc.analyse(js)
     if analysis.feasible:
-        return analysis, smt.confirm_feasible(js, analysis, timeout_ms=timeout_ms)
+        return analysis, witness.confirm_feasible(js, analysis, timeout_ms=timeout_ms)
     return analysis, smt.confirm_infeasible(js, pdc.unsat_core(js, analysis), timeout_ms=timeout_ms)
 
 
@@ -105,7 +105,7 @@ def test_case_a_is_sat_with_the_witness_encoding() -> None:
     # one tracked fact assertion per job, the WCET untracked as non-negative
     assert "(assert (! (and (= C_0 3.6) (= R_0 0.0) (= D_0 6.0)) :named job_0))" in out.script
     assert out.script.count(":named job_") == 3
-    assert "(assert (>= C_2 0))" in out.script
+    assert "(>= C_2 0)" in out.script
     assert cvc5_run(out.script) == ("sat", None)
 
 
@@ -130,7 +130,7 @@ def test_point_one_plus_point_two_fits_in_point_three_exactly() -> None:
     analysis, out = check(fits)
     assert analysis.min_slack == 0
     assert out.answer == "sat"
-    assert "(= C_0 0.1)" in out.script and "(= D_1 0.3)" in out.script
+    assert "(= C_0 0.1)" in out.script and "(= C_1 0.2)" in out.script and "(= D_0 0.3)" in out.script
     assert cvc5_run(out.script)[0] == "sat"
 
     too_tight = JobSet.from_tuples([("a", "0", "0.1", "0.2999999999"), ("b", "0", "0.2", "0.2999999999")])
@@ -166,10 +166,10 @@ def test_the_sha256_covers_the_exact_script() -> None:
 def test_scripts_are_deterministic() -> None:
     js = case_jobset("A")
     analysis = pdc.analyse(js)
-    first = smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
-    second = smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
+    first = witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
+    second = witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
     assert first.script == second.script and first.sha256 == second.sha256
-    other_seed = smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS, seed=7)
+    other_seed = witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS, seed=7)
     assert "(set-option :random-seed 7)" in other_seed.script
     assert other_seed.answer == "sat"
 
@@ -179,7 +179,7 @@ def test_zero_wcet_jobs_finish_at_their_release() -> None:
     analysis, out = check(js)
     assert analysis.feasible and analysis.min_slack == 0
     assert out.answer == "sat"
-    assert "(assert (and (= C_0 0.0) (<= R_0 (- D_0 MS))))" in out.script
+    assert "(assert (and (>= C_0 0) (= C_0 0.0) (<= 2.0 (- 2.0 MS))))" in out.script
 
     lone = JobSet.from_tuples([("x", "1", "0.5", "1")])  # C > 0 with r = d is infeasible on its own
     _, out = check(lone)
@@ -255,12 +255,12 @@ def test_witness_rejects_a_wrong_min_slack_claim(rows: list[tuple[int, int, int]
     analysis = pdc.analyse(js)
     if not analysis.feasible:
         # the EDF schedule of an infeasible set is no witness
-        assert smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS).answer == "unsat"
+        assert witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS).answer == "unsat"
         return
-    assert smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS).answer == "sat"
+    assert witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS).answer == "sat"
     for wrong in (analysis.min_slack + 1, analysis.min_slack - 1):
         lying = dataclasses.replace(analysis, min_slack=wrong)
-        assert smt.confirm_feasible(js, lying, timeout_ms=TIMEOUT_MS).answer == "unsat"
+        assert witness.confirm_feasible(js, lying, timeout_ms=TIMEOUT_MS).answer == "unsat"
 
 
 def test_witness_rejects_a_schedule_with_overlapping_or_short_pieces() -> None:
@@ -272,22 +272,22 @@ def test_witness_rejects_a_schedule_with_overlapping_or_short_pieces() -> None:
     early = (pdc.Piece(first.job, first.start, first.end), second, pdc.Piece(third.job, 7, 10))  # before r = 8
     for schedule in (overlap, short, early):
         bad = dataclasses.replace(analysis, schedule=schedule)
-        assert smt.confirm_feasible(js, bad, timeout_ms=TIMEOUT_MS).answer == "unsat"
+        assert witness.confirm_feasible(js, bad, timeout_ms=TIMEOUT_MS).answer == "unsat"
 
 
 def test_witness_rejects_a_window_that_is_not_the_tightest() -> None:
     js = JobSet.from_tuples([("a", "0", "1", "4"), ("b", "5", "0.5", "6"), ("c", "0", "1", "10")])
     analysis = pdc.analyse(js)
-    assert analysis.tightest.jobs == (1,) and js.dec(analysis.min_slack) == Decimal("0.5")
-    out = smt.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
+    assert js.dec(analysis.min_slack) == Decimal("0.5")
+    out = witness.confirm_feasible(js, analysis, timeout_ms=TIMEOUT_MS)
     assert out.answer == "sat"
     assert "(assert (= MS (- (- D_1 R_1) C_1)))" in out.script
-    wide = pdc.Window(0, 10, (0, 1, 2), 25)  # slack 7.5, not the claimed 0.5
-    bad = dataclasses.replace(analysis, tightest=wide)
-    out = smt.confirm_feasible(js, bad, timeout_ms=TIMEOUT_MS)
-    assert out.answer == "unsat"
+    [part] = witness.plan_of(js, analysis).parts
+    wide = witness.TightWindow(0, 2, (0, 1, 2))  # [0, 10]: slack 7.5, not the claimed 0.5
+    bad = witness.check_part(dataclasses.replace(part, window=wide), TIMEOUT_MS)
+    assert bad.answer == "unsat"
     # the script itself states that the window's jobs lie inside it
-    assert "(assert (and (<= D_0 D_2) (<= R_0 R_1) (<= D_1 D_2) (<= R_0 R_2)))" in out.script
+    assert "(assert (and (<= 4.0 D_2) (<= R_0 5.0) (<= 6.0 D_2) (<= R_0 0.0)))" in bad.script
 
 
 def test_violated_window_is_sat_for_a_window_that_fits() -> None:
@@ -295,15 +295,6 @@ def test_violated_window_is_sat_for_a_window_that_fits() -> None:
     out = smt.confirm_infeasible(js, pdc.Window(0, 11, (0, 1), 56), timeout_ms=TIMEOUT_MS)
     assert out.answer == "sat" and out.core is None
     assert cvc5_run(out.script)[0] == "sat"
-
-
-def test_free_boundaries_encoding_agrees() -> None:
-    for name in ("A", "C"):
-        js = case_jobset(name)
-        out = smt.confirm_feasible(js, pdc.analyse(js), timeout_ms=TIMEOUT_MS, free_boundaries=True)
-        assert out.answer == "sat"
-        assert "(declare-const S_0 Real)(declare-const E_0 Real)" in out.script
-        assert cvc5_run(out.script)[0] == "sat"
 
 
 def test_naive_baseline_agrees_with_the_gate() -> None:
@@ -351,13 +342,13 @@ def test_a_timeout_during_parsing_is_unknown() -> None:
     js = JobSet.from_tuples(rows)
     analysis = pdc.analyse(js)
     assert analysis.feasible
-    out = smt.confirm_feasible(js, analysis, timeout_ms=1)
+    out = witness.confirm_feasible(js, analysis, timeout_ms=1)
     assert len(smt._slices(out.script)) > 1
-    assert len(out.script) > smt._BACKGROUND_FREE_CHARS  # its context is freed on a helper thread
     assert out.answer == "unknown"
+    assert [part["answer"] for part in out.parts] == ["unknown"] * len(out.parts)
     assert out.elapsed_ms < 2000
     # with time to spare the same instance is confirmed
-    assert smt.confirm_feasible(js, analysis, timeout_ms=60_000).answer == "sat"
+    assert witness.confirm_feasible(js, analysis, timeout_ms=60_000).answer == "sat"
 
 
 def test_errors_are_unknown_even_when_z3_goes_on_to_answer() -> None:
@@ -413,7 +404,7 @@ def test_exact_decimals_reach_the_solver_unrounded() -> None:
 def test_a_negative_seed_is_refused() -> None:
     js = case_jobset("A")
     with pytest.raises(ValueError, match="seed"):
-        smt.confirm_feasible(js, pdc.analyse(js), timeout_ms=TIMEOUT_MS, seed=-1)
+        witness.confirm_feasible(js, pdc.analyse(js), timeout_ms=TIMEOUT_MS, seed=-1)
 
 
 def test_only_the_rejection_script_asks_for_unsat_cores() -> None:
