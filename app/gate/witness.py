@@ -63,9 +63,9 @@ SPLIT_MIN_JOBS = 4000
 PART_MIN_JOBS = 2000
 # Enough parts that two worker processes share the load evenly ...
 TARGET_PARTS = 8
-# ... and none so large that Z3 nears the solver timeout on it (z3 5.5: 0.35-0.75 s for 5 000 jobs on
+# ... and none so large that Z3 nears the solver timeout on it (z3 5.5: 0.12-0.3 s for 2 000 jobs on
 # a loaded 2-core machine, against VERIROS_SMT_TIMEOUT_MS = 2000 per part).
-PART_MAX_JOBS = 5000
+PART_MAX_JOBS = 2000
 
 _CHAIN_LINK = 1024  # boundaries per `(<= ...)` link of the non-overlap chain
 
@@ -152,8 +152,18 @@ def tightest_window(d: Sequence[int], finish: Sequence[int], pj: Sequence[int], 
     return TightWindow(a, b, jobs), t1, pe[last], first
 
 
+@dataclass(frozen=True)
+class Sizes:
+    """When to cut and how large parts are (the defaults above; tests use small ones)."""
+
+    split_min_jobs: int = SPLIT_MIN_JOBS
+    part_min_jobs: int = PART_MIN_JOBS
+    part_max_jobs: int = PART_MAX_JOBS
+    parts_wanted: int = TARGET_PARTS
+
+
 def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int], pe: Sequence[int],
-         min_slack: int, *, seed: int = 0, parts_wanted: int = TARGET_PARTS) -> Plan:
+         min_slack: int, *, seed: int = 0, sizes: Sizes = Sizes()) -> Plan:
     """Cut the EDF witness of a feasible set into parts (see the module docstring for the soundness)."""
     n = len(js)
     r, c, d = js.r, js.c, js.d
@@ -161,10 +171,10 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
     npieces = len(pj)
     cuts: list[int] = []           # piece positions where a new part starts
     reason: str
-    if n < SPLIT_MIN_JOBS or parts_wanted <= 1 or npieces == 0:
-        reason = f"one part: {n} jobs (parts are cut from {SPLIT_MIN_JOBS} jobs on)"
+    if n < sizes.split_min_jobs or sizes.parts_wanted <= 1 or npieces == 0:
+        reason = f"one part: {n} jobs (parts are cut from {sizes.split_min_jobs} jobs on)"
     else:
-        size = min(PART_MAX_JOBS, max(PART_MIN_JOBS, -(-n // parts_wanted)))
+        size = min(sizes.part_max_jobs, max(sizes.part_min_jobs, -(-n // sizes.parts_wanted)))
         first_piece = [-1] * n
         last_piece = [-1] * n
         for idx, j in enumerate(pj):
@@ -372,16 +382,16 @@ def outcome(plan_: Plan, results: Sequence[PartResult], started: float) -> SmtOu
                       parts=tuple(parts_provenance(results)), reason=reason)
 
 
-def plan_of(js: JobSet, analysis: Analysis, *, seed: int = 0, parts_wanted: int = TARGET_PARTS) -> Plan:
+def plan_of(js: JobSet, analysis: Analysis, *, seed: int = 0, sizes: Sizes = Sizes()) -> Plan:
     """`plan` from a finished analysis (its schedule, finish times and min_slack)."""
     sched = analysis.schedule
     return plan(js, analysis.finish, [x.job for x in sched], [x.start for x in sched], [x.end for x in sched],
-                analysis.min_slack, seed=seed, parts_wanted=parts_wanted)
+                analysis.min_slack, seed=seed, sizes=sizes)
 
 
 def confirm_feasible(js: JobSet, analysis: Analysis, *, timeout_ms: int, seed: int = 0,
-                     parts_wanted: int = TARGET_PARTS) -> SmtOutcome:
+                     sizes: Sizes = Sizes()) -> SmtOutcome:
     """Z3's check of a feasible verdict and its min_slack, part by part in this process (expect sat)."""
     started = time.perf_counter()
-    p = plan_of(js, analysis, seed=seed, parts_wanted=parts_wanted)
+    p = plan_of(js, analysis, seed=seed, sizes=sizes)
     return outcome(p, [check_part(spec, timeout_ms) for spec in p.parts], started)
