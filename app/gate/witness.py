@@ -9,8 +9,10 @@ part):
   their lengths summing to C_i;
 * its pieces in time order do not overlap, between lo_p and hi_p: one chain
   `(<= lo_p s_0 e_0 s_1 e_1 ... hi_p)`;
-* MS >= 0; and in the ONE part that holds the tightest window W (bounding jobs a, b): W's jobs lie in
-  [R_a, D_b] and MS = (D_b - R_a) - sum of their C.
+* MS >= 0;
+* for the tightest window W = [t1, t2] (bounding jobs a, b): W's jobs in J_p lie inside [t1, t2], and
+  either their WCETs sum to the constant sigma_p (every part holding some of W's jobs but b), or, in the
+  part holding b, MS = (D_b - t1) - (the C of W's jobs there + the sigma_q of the other parts).
 
 **Why `sat` of every part proves the whole claim** (feasible, min_slack = m):
 
@@ -20,14 +22,15 @@ part):
 2. A schedule in which every job runs inside [r_i, d_i - m] gives every PDC window slack >= m: the jobs
    of window [t1, t2] (r_i >= t1, d_i <= t2) run, without overlap, inside [t1, t2 - m], so their demand
    is at most t2 - t1 - m. With m >= 0 every window fits: J is feasible.
-3. W's jobs are distinct jobs of one window [r_a, d_b] (a subset of its jobs), so that window's demand is
-   at least their sum and its slack at most m. Hence min_slack = m exactly.
+3. W's listed jobs are distinct (the parts partition J) and lie in the window [t1, t2] = [r_a, d_b]; each
+   part confirms its share sigma_q against its own facts, so their WCETs sum to t2 - t1 - m. The window's
+   demand is at least that, its slack at most m. Hence min_slack = m exactly.
 
 Where the parts are cut: only at a time t where no job is in progress (every job that ran before t has
-finished by t), so no job's pieces cross a cut, and never strictly inside the tightest window's busy
-stretch, so W lies in one part. Idle points of the schedule (the ends of busy periods) are such times,
-but so is every moment between two jobs that no preempted job spans: even ONE long busy period usually
-splits. A set whose schedule has no such time (one job preempted across everything) stays one part.
+finished by t), so no job's pieces cross a cut. Idle points of the schedule (the ends of busy periods) are
+such times, but so is every moment between two jobs that no preempted job spans: ONE long busy period
+splits too, and W may span several parts (3.). A schedule with no such time (one job preempted across
+everything) stays one part, and Z3 may then run out of time on a large one: `best_effort`, with the reason.
 
 W is found from the schedule: k = a job of least d_k - f_k (= min_slack, SPEC §2); walking back from f_k
 over contiguous pieces of jobs with deadline <= d_k to t1, every job run in [t1, f_k] was released at or
@@ -99,8 +102,14 @@ class PartSpec:
     piece_job: tuple[int, ...]          # the part's pieces in time order (global job index, start, end)
     piece_start: tuple[int, ...]
     piece_end: tuple[int, ...]
-    window: TightWindow | None          # in the one part that holds it
-    window_part: int                    # which part holds it (for the comment)
+    window_part: int                    # the part holding W's job b: it states MS = W's slack
+    window_a: int                       # W's bounding jobs (global indices) and its bounds t1 = r_a, t2 = d_b
+    window_b: int
+    window_t1: int
+    window_t2: int
+    window_jobs: tuple[int, ...]        # W's jobs in this part (global indices, ascending)
+    window_sums: tuple[int, ...]        # in the window part: the sum of C over W's jobs in every other part
+                                        # that holds some (each such part asserts its own sum)
 
 
 @dataclass(frozen=True)
@@ -167,7 +176,7 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
     """Cut the EDF witness of a feasible set into parts (see the module docstring for the soundness)."""
     n = len(js)
     r, c, d = js.r, js.c, js.d
-    window, t1, fk, wfirst = tightest_window(d, finish, pj, ps, pe, r)
+    window, _, _, _ = tightest_window(d, finish, pj, ps, pe, r)
     npieces = len(pj)
     cuts: list[int] = []           # piece positions where a new part starts
     reason: str
@@ -192,8 +201,7 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
                 begun += 1
             if last_piece[j] == idx:
                 open_jobs -= 1
-            t = pe[idx]
-            if open_jobs == 0 and since >= size and not t1 < t < fk and n - begun >= size // 2:
+            if open_jobs == 0 and since >= size and n - begun >= size // 2:
                 cuts.append(idx + 1)
                 since = 0
         if cuts:
@@ -216,10 +224,15 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
     for j in range(n):
         if not seen[j]:  # C_j = 0: no piece; it goes with the part its release falls in
             members[max(0, bisect_right(los, r[j]) - 1)].append(j)
-    if wfirst is None:  # a job with C = 0 alone: where its release falls, like every such job
-        wpart = max(0, bisect_right(los, r[window.a]) - 1)
-    else:
-        wpart = bisect_right(bounds, wfirst) - 1
+    part_of = [0] * n
+    for p in range(count):
+        for j in members[p]:
+            part_of[j] = p
+    wpart = part_of[window.b]
+    wjobs: list[list[int]] = [[] for _ in range(count)]
+    for j in window.jobs:
+        wjobs[part_of[j]].append(j)
+    sums = [sum(c[j] for j in wjobs[p]) for p in range(count)]
     ids = js.ids
     specs = []
     for p in range(count):
@@ -233,7 +246,9 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
             jobs=jobs, ids=tuple(ids[j] for j in jobs), r=tuple(r[j] for j in jobs), c=tuple(c[j] for j in jobs),
             d=tuple(d[j] for j in jobs), piece_job=tuple(pj[bounds[p]:bounds[p + 1]]),
             piece_start=tuple(ps[bounds[p]:bounds[p + 1]]), piece_end=tuple(pe[bounds[p]:bounds[p + 1]]),
-            window=window if p == wpart else None, window_part=wpart))
+            window_part=wpart, window_a=window.a, window_b=window.b, window_t1=r[window.a], window_t2=d[window.b],
+            window_jobs=tuple(sorted(wjobs[p])),
+            window_sums=tuple(sums[q] for q in range(count) if q != p and wjobs[q]) if p == wpart else ()))
     return Plan(tuple(specs), reason)
 
 
@@ -249,8 +264,14 @@ def part_script(spec: PartSpec) -> str:
     lit = _lit
     npieces = len(spec.piece_job)
     last_part = spec.index == spec.count - 1
-    w = spec.window
     pos = {j: k for k, j in enumerate(spec.jobs)}
+    here = spec.index == spec.window_part
+    # R_a and D_b are declared where the window's slack is stated (a may lie in an earlier part)
+    wa = spec.window_a if here and spec.window_a in pos else -1
+    wb = spec.window_b if here else -1
+    lo_w = f"R_{wa}" if wa >= 0 else lit(spec.window_t1, p)
+    hi_w = f"D_{wb}" if wb >= 0 else lit(spec.window_t2, p)
+    mine = sum(spec.c[pos[j]] for j in spec.window_jobs)
     lines = [
         "; VeriROS CA gate instance (SMT-LIB 2.6, QF_LRA)",
         f"; encoding: {ENCODING_WITNESS}",
@@ -262,9 +283,12 @@ def part_script(spec: PartSpec) -> str:
         "; parts are separated by (reset) and each is checked on its own; together they are the whole set's"
         " witness:",
         ";   the parts partition the jobs, and each part's pieces end by the time the next part's begin",
-        f"; claimed min_slack of the whole set: {lit(spec.min_slack, p)}; its tightest window is in part"
-        f" {spec.window_part + 1}"
-        + ("" if w is None else f": [R_{w.a}, D_{w.b}] holding {len(w.jobs)} job(s)"),
+        f"; claimed min_slack of the whole set: {lit(spec.min_slack, p)}; the tightest window"
+        f" [{lit(spec.window_t1, p)}, {lit(spec.window_t2, p)}] (jobs {spec.window_a} to {spec.window_b}) has"
+        f" {len(spec.window_jobs)} of its jobs here"
+        + (f" and its slack is stated here, with the WCET sums of its jobs in other parts ({len(spec.window_sums)}"
+           " part(s), each asserted there)" if here else
+           "" if not spec.window_jobs else f"; their WCETs sum to {lit(mine, p)}, used in part {spec.window_part + 1}"),
         "; facts are named job_i; add (set-option :produce-unsat-cores true) to ask a solver for a core",
         "; job index -> job id (JSON string):",
     ]
@@ -277,9 +301,6 @@ def part_script(spec: PartSpec) -> str:
     lines.append("(assert (>= MS 0))")
     r, c, d = spec.r, spec.c, spec.d
     # facts: C_i for every job, and R_a, D_b for the window's bounding jobs
-    wa = wb = -1
-    if w is not None:
-        wa, wb = w.a, w.b
     for k, j in enumerate(spec.jobs):
         if j == wa or j == wb:
             decl = f"(declare-const C_{j} Real)"
@@ -293,18 +314,24 @@ def part_script(spec: PartSpec) -> str:
             lines.append(f"{decl}(assert (! (and {' '.join(fact)}) :named job_{j}))")
         else:
             lines.append(f"(declare-const C_{j} Real)(assert (! (= C_{j} {lit(c[k], p)}) :named job_{j}))")
-    if w is not None:
-        # MS is the window's slack over the jobs it lists, and they lie inside it: min_slack <= MS
-        terms = [f"C_{j}" for j in w.jobs]
-        total = terms[0] if len(terms) == 1 else "(+ " + " ".join(terms) + ")"
-        lines.append(f"(assert (= MS (- (- D_{wb} R_{wa}) {total})))")
+    if spec.window_jobs:
+        terms = [f"C_{j}" for j in spec.window_jobs]
+        if here:
+            # MS is the window's slack over the jobs it lists (here and in other parts), and they lie inside
+            # it: min_slack <= MS
+            terms += [lit(x, p) for x in spec.window_sums]
+            total = terms[0] if len(terms) == 1 else "(+ " + " ".join(terms) + ")"
+            lines.append(f"(assert (= MS (- (- {hi_w} {lo_w}) {total})))")
+        else:
+            total = terms[0] if len(terms) == 1 else "(+ " + " ".join(terms) + ")"
+            lines.append(f"(assert (= {total} {lit(mine, p)}))")
         inside = []
-        for j in w.jobs:
+        for j in spec.window_jobs:
             k = pos[j]
             if j != wa:
-                inside.append(f"(<= R_{wa} {lit(r[k], p)})")
+                inside.append(f"(<= {lo_w} {lit(r[k], p)})")
             if j != wb:
-                inside.append(f"(<= {lit(d[k], p)} D_{wb})")
+                inside.append(f"(<= {lit(d[k], p)} {hi_w})")
         if inside:
             lines.append("(assert (and " + " ".join(inside) + "))")
     starts = [lit(x, p) for x in spec.piece_start]

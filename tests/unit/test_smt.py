@@ -283,8 +283,9 @@ def test_witness_rejects_a_window_that_is_not_the_tightest() -> None:
     assert out.answer == "sat"
     assert "(assert (= MS (- (- D_1 R_1) C_1)))" in out.script
     [part] = witness.plan_of(js, analysis).parts
-    wide = witness.TightWindow(0, 2, (0, 1, 2))  # [0, 10]: slack 7.5, not the claimed 0.5
-    bad = witness.check_part(dataclasses.replace(part, window=wide), TIMEOUT_MS)
+    # [0, 10] holding all three: slack 7.5, not the claimed 0.5
+    wide = dataclasses.replace(part, window_a=0, window_b=2, window_t1=0, window_t2=100, window_jobs=(0, 1, 2))
+    bad = witness.check_part(wide, TIMEOUT_MS)
     assert bad.answer == "unsat"
     # the script itself states that the window's jobs lie inside it
     assert "(assert (and (<= 4.0 D_2) (<= R_0 5.0) (<= 6.0 D_2) (<= R_0 0.0)))" in bad.script

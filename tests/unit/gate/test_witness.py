@@ -87,8 +87,10 @@ def test_parts_partition_the_jobs_and_join_in_time() -> None:
             assert set(part.piece_job) <= set(part.jobs)      # no job's pieces cross a cut
             assert part.lo is not None and part.hi is not None
             assert part.lo <= part.piece_start[0] and part.piece_end[-1] <= part.hi
-        holding = [p for p in plan.parts if p.window is not None]
-        assert len(holding) == 1 and set(holding[0].window.jobs) <= set(holding[0].jobs)  # type: ignore[union-attr]
+        for part in plan.parts:
+            assert set(part.window_jobs) <= set(part.jobs)
+            assert part.window_part == plan.parts[0].window_part
+        assert plan.parts[0].window_b in plan.parts[plan.parts[0].window_part].jobs
 
 
 def test_every_part_is_sat_and_other_solvers_agree() -> None:
@@ -158,14 +160,28 @@ def test_one_busy_period_still_splits_between_jobs() -> None:
     assert out.answer == "sat" and js.dec(a.min_slack) == 2
 
 
-def test_the_tightest_stretch_is_never_cut() -> None:
-    # released together, run in deadline order: the tightest window is [0, d_k] for the last job k
+def test_a_window_spanning_parts_is_summed_across_them() -> None:
+    # released together, run in deadline order: the tightest window is [0, 100], the whole schedule
     js = JobSet.from_tuples([(f"j{i}", 0, 1, 50 + i) for i in range(39)] + [("last", 0, 61, 100)])
     a = pdc.analyse(js)
     assert js.dec(a.min_slack) == 0
     plan = witness.plan_of(js, a, sizes=SMALL)
-    assert len(plan.parts) == 1 and "no moment" in plan.reason
-    assert witness.confirm_feasible(js, a, timeout_ms=TIMEOUT_MS, sizes=SMALL).answer == "sat"
+    assert len(plan.parts) > 1
+    assert sum(len(p.window_jobs) for p in plan.parts) == 40
+    out = witness.confirm_feasible(js, a, timeout_ms=TIMEOUT_MS, sizes=SMALL)
+    assert out.answer == "sat" and cvc5_answers(out.script) == ["sat"] * len(plan.parts)
+    # a wrong share in the part that states the slack, or a wrong sum claimed by another part, is caught
+    home = plan.parts[plan.parts[0].window_part]
+    assert home.window_sums
+    lying = dataclasses.replace(home, window_sums=(home.window_sums[0] + 1, *home.window_sums[1:]))
+    assert witness.check_part(lying, TIMEOUT_MS).answer == "unsat"
+    other = next(p for p in plan.parts if p.window_jobs and p.index != home.index)
+    shifted = dataclasses.replace(other, c=tuple(x + 1 if j == other.window_jobs[0] else x
+                                                 for j, x in zip(other.jobs, other.c)))
+    assert witness.check_part(shifted, TIMEOUT_MS).answer == "unsat"
+    # a job outside the window claimed inside it: t1 past its release
+    late_t1 = dataclasses.replace(other, window_t1=other.window_t1 + 1)
+    assert witness.check_part(late_t1, TIMEOUT_MS).answer == "unsat"
 
 
 def test_a_job_preempted_across_everything_leaves_one_part() -> None:
