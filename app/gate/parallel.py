@@ -14,7 +14,9 @@ from __future__ import annotations
 import atexit
 import logging
 import multiprocessing
+import os
 import threading
+import time
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -28,10 +30,22 @@ log = logging.getLogger("veriros.gate")
 POOL_MIN_JOBS = 4000
 # Extra time a part may take beyond its Z3 deadline (writing its text, the round trip to the process).
 _GRACE_S = 30.0
+_PARENT_POLL_S = 0.5
 
 _lock = threading.Lock()
 _pool: ProcessPoolExecutor | None = None
 _workers = 0
+
+
+def _follow_parent(parent: int) -> None:
+    """In a worker: exit once the API process is gone (a SIGKILLed server must not leave Z3 processes)."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_PARENT_POLL_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="gate-parent-watch", daemon=True).start()
 
 
 def _warm() -> int:
@@ -50,7 +64,8 @@ def start(workers: int) -> None:
             return
         # spawn, not fork: the API process runs threads (the server, the policy worker), and a forked
         # child would inherit their locks mid-use
-        _pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        _pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                    initializer=_follow_parent, initargs=(os.getpid(),))
         _workers = workers
         pool = _pool
 
