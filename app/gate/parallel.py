@@ -92,6 +92,13 @@ def stop() -> None:
 atexit.register(stop)
 
 
+def _restart() -> None:
+    """Replace a broken pool by a fresh one of the same size (this request's parts are checked in-process)."""
+    size = _workers
+    stop()
+    start(size)
+
+
 def workers() -> int:
     """How many worker processes the running pool has (0: none, parts are checked in-process)."""
     return _workers
@@ -116,7 +123,7 @@ class Pending:
                 out.append(fut.result(timeout=wait_s))
             except BrokenProcessPool:
                 log.error("a gate worker process died; checking part %d in-process", spec.index + 1)
-                stop()
+                _restart()
                 out.append(check_part(spec, self._timeout_ms))
             except TimeoutError:
                 # Z3 bounds itself, so this is a stalled process: the part stays unchecked (unknown), and
@@ -136,6 +143,6 @@ def submit(specs: Sequence[PartSpec], timeout_ms: int) -> Pending:
     try:
         futures = [pool.submit(check_part, s, timeout_ms) for s in specs]
     except (BrokenProcessPool, RuntimeError):
-        stop()
+        _restart()
         return Pending(specs, timeout_ms, None)
     return Pending(specs, timeout_ms, futures)

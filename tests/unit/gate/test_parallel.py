@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -56,3 +59,33 @@ def test_starting_twice_or_with_no_workers_is_harmless() -> None:
     parallel.stop()
     parallel.stop()
     assert parallel.workers() == 0
+
+
+def pool_processes() -> list[int]:
+    """This process's children that are spawned multiprocessing workers."""
+    me = os.getpid()
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if ppid == me and b"spawn_main" in cmd:
+            out.append(int(entry.name))
+    return out
+
+
+def test_a_dead_worker_is_replaced_and_the_parts_still_checked(pool: None) -> None:
+    js = big_set(parallel.POOL_MIN_JOBS + 2000)
+    plan = witness.plan_of(js, pdc.analyse(js))
+    assert [r.answer for r in parallel.submit(plan.parts, TIMEOUT_MS).results()] == ["sat"] * len(plan.parts)
+    victims = pool_processes()
+    assert len(victims) == 2
+    os.kill(victims[0], signal.SIGKILL)
+    results = parallel.submit(plan.parts, TIMEOUT_MS).results()
+    assert [r.answer for r in results] == ["sat"] * len(plan.parts)
+    assert parallel.workers() == 2
+    assert [r.answer for r in parallel.submit(plan.parts, TIMEOUT_MS).results()] == ["sat"] * len(plan.parts)
