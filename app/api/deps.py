@@ -11,10 +11,13 @@ from sqlmodel import Session
 from starlette.responses import Response
 
 from app import jsonio
+from app.api.errors import UnsupportedMediaType, domain_error_response
 from app.auth import Principal, authenticate
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
 from app.config import Settings
 from app.errors import InvalidInput, Unauthenticated, VerirosError
+from app.ledger.core import Ledger
 
 
 class DecimalRequest(Request):
@@ -32,10 +35,6 @@ class DecimalRequest(Request):
         return self._json
 
 
-class UnsupportedMediaType(VerirosError):
-    code = "unsupported_media_type"
-
-
 class DecimalRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -43,8 +42,6 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            from app.api.errors import domain_error_response
-
             if takes_body and not req.headers.get("authorization"):
                 # Every body-taking route needs a token: an anonymous caller gets 401 before any parsing.
                 return domain_error_response(Unauthenticated("missing bearer token"))
@@ -75,6 +72,16 @@ def get_settings_dep(request: Request) -> Settings:
 def get_keystore(request: Request) -> KeyStore:
     ks: KeyStore = request.app.state.keystore
     return ks
+
+
+def get_lifecycle(request: Request) -> Lifecycle:
+    lifecycle: Lifecycle = request.app.state.lifecycle
+    return lifecycle
+
+
+def get_ledger(request: Request) -> Ledger:
+    ledger: Ledger = request.app.state.ledger
+    return ledger
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -108,6 +115,8 @@ ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 KeyStoreDep = Annotated[KeyStore, Depends(get_keystore)]
+LifecycleDep = Annotated[Lifecycle, Depends(get_lifecycle)]
+LedgerDep = Annotated[Ledger, Depends(get_ledger)]
 
 __all__ = ["DecimalRoute", "InvalidInput", "SessionDep", "ReadSessionDep", "PrincipalDep", "SettingsDep",
-           "KeyStoreDep", "UnsupportedMediaType"]
+           "KeyStoreDep", "LifecycleDep", "LedgerDep", "UnsupportedMediaType"]
