@@ -25,6 +25,8 @@ import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
 
+import httpx  # noqa: E402
+
 from app import jsonio  # noqa: E402
 from app.gate import pdc  # noqa: E402
 from app.gate.model import Job, JobSet  # noqa: E402
@@ -70,7 +72,9 @@ def run(workers: int, sets: dict[str, list[dict[str, Any]]]) -> None:
                                             "VERIROS_MAX_BODY_BYTES": str(64 * 1024 * 1024)}).start("--no-worker")
         try:
             time.sleep(3)  # the worker processes are spawned and warmed in the background
-            with srv.client(srv.token("fleet")) as c:
+            headers = {"Authorization": f"Bearer {srv.token('fleet')}"}
+            # a loaded shared machine can take minutes over the in-process baseline
+            with httpx.Client(base_url=srv.url, headers=headers, timeout=900, trust_env=False) as c:
                 jobs10 = feasible_jobs(10)
                 for _ in range(5):
                     admit(c, jobs10)
