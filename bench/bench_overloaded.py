@@ -46,4 +46,5 @@ def main(n: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 100_000)
+    numbers = [int(a) for a in sys.argv[1:] if a.isdigit()]  # `python -m bench NAME` passes NAME along
+    main(numbers[0] if numbers else 100_000)
