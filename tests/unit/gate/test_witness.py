@@ -10,6 +10,8 @@ from decimal import Decimal
 import cvc5
 import pytest
 import z3
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.gate import pdc, witness
 from app.gate.model import JobSet
@@ -227,3 +229,23 @@ def test_a_timeout_in_one_part_names_it() -> None:
     out = witness.outcome(plan, results, 0.0)
     assert out.answer == "unknown"
     assert out.reason is not None and out.reason.startswith(f"Z3 did not answer part(s) 2 of {len(results)}")
+
+
+TINY = witness.Sizes(split_min_jobs=4, part_min_jobs=2, part_max_jobs=3, parts_wanted=8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 40), st.integers(0, 6), st.integers(0, 20)), min_size=4, max_size=14))
+def test_random_sets_in_tiny_parts_agree_with_brute_force(rows: list[tuple[int, int, int]]) -> None:
+    js = JobSet.from_tuples([(f"j{i}", Decimal(r) / 2, Decimal(c) / 2, Decimal(r + w) / 2)
+                             for i, (r, c, w) in enumerate(rows)])
+    a = pdc.analyse(js)
+    assert a.min_slack == brute_min_slack(js)
+    out = witness.confirm_feasible(js, a, timeout_ms=TIMEOUT_MS, sizes=TINY)
+    assert out.answer == ("sat" if a.feasible else "unsat")
+    assert cvc5_answers(out.script).count("unsat") == [p["answer"] for p in out.parts].count("unsat")
+    if a.feasible:
+        for wrong in (a.min_slack + 1, a.min_slack - 1):
+            lie = witness.confirm_feasible(js, dataclasses.replace(a, min_slack=wrong), timeout_ms=TIMEOUT_MS,
+                                           sizes=TINY)
+            assert lie.answer == "unsat"
