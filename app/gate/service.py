@@ -55,6 +55,14 @@ def _disagree(what: str, script: str) -> InternalError:
                          error_id=error_id)
 
 
+def _unsat_parts(outcome: smt.SmtOutcome) -> str:
+    """The parts Z3 answered `unsat` (what the log needs; the whole script can be tens of MB)."""
+    raw = outcome.script.encode("utf-8")
+    picked = [raw[int(str(p["offset"])):int(str(p["offset"])) + int(str(p["length"]))].decode("utf-8")
+              for p in outcome.parts if p.get("answer") == "unsat"]
+    return "".join(picked) or outcome.script
+
+
 def decide(js: JobSet, opts: GateOptions = GateOptions()) -> Admitted | Rejected:
     """Decide EDF feasibility of `js` exactly, confirmed by Z3."""
     started = time.perf_counter()
@@ -71,7 +79,7 @@ def decide(js: JobSet, opts: GateOptions = GateOptions()) -> Admitted | Rejected
         plan, parts = pending[0]
         outcome = witness.outcome(plan, parts.results(), started)
         if outcome.answer == "unsat":
-            raise _disagree("direct: feasible, z3: unsat", outcome.script)
+            raise _disagree("direct: feasible, z3: unsat", _unsat_parts(outcome))
         quality = "exact" if outcome.answer == "sat" else "best_effort"
         return Admitted(js, analysis, outcome, quality, (time.perf_counter() - started) * 1000)
     core = pdc.unsat_core(js, analysis)

@@ -51,3 +51,20 @@ def test_z3_unsat_on_a_part_of_a_feasible_set_is_an_internal_error(monkeypatch: 
     monkeypatch.setattr(parallel, "check_part", lying)
     with pytest.raises(InternalError, match="disagree"):
         service.decide(many_jobs(witness.SPLIT_MIN_JOBS + 1000), OPTS)
+
+
+def test_the_disagreement_log_holds_only_the_parts_z3_refuted(monkeypatch: pytest.MonkeyPatch,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
+    parallel.stop()
+    real = witness.check_part
+
+    def lying(spec: witness.PartSpec, timeout_ms: int) -> witness.PartResult:
+        res = real(spec, timeout_ms)
+        return dataclasses.replace(res, answer="unsat") if spec.index == 1 else res
+
+    monkeypatch.setattr(parallel, "check_part", lying)
+    with caplog.at_level("ERROR", logger="veriros.gate"), pytest.raises(InternalError):
+        service.decide(many_jobs(witness.SPLIT_MIN_JOBS + 1000), OPTS)
+    [record] = [r for r in caplog.records if "disagreement" in r.getMessage()]
+    assert record.getMessage().count("; VeriROS CA gate instance") == 1
+    assert "; part 2 of" in record.getMessage()
