@@ -1,7 +1,8 @@
 """One source of time for the lifecycle, the ledger and the worker, so tests can move time instead of sleeping.
 
-`SYSTEM` is the real clock. A test builds a `ManualClock` and passes it where a `clock=` parameter is taken
-(`create_app(clock=...)`, `Ledger(..., clock=...)`, `PolicyWorker(..., clock=...)`) and advances it.
+`SYSTEM` is the real clock. A test builds a `ManualClock` (time stands still until advanced) or an
+`OffsetClock` (real time that can jump ahead) and passes it where a `clock=` parameter is taken
+(`create_app(clock=...)`, `Lifecycle`, `Ledger`, `PolicyWorker`), then advances it instead of sleeping.
 """
 
 from __future__ import annotations
@@ -61,6 +62,33 @@ class ManualClock:
         with self._lock:
             self._now += timedelta(seconds=seconds)
             self._mono += seconds
+
+
+class OffsetClock:
+    """The machine's clock plus an offset a test can grow: time flows as usual, `advance` jumps ahead."""
+
+    def __init__(self) -> None:
+        self._offset = 0.0
+        self._lock = threading.Lock()
+
+    def now(self) -> datetime:
+        """The real time plus the offset."""
+        with self._lock:
+            offset = self._offset
+        return datetime.now(timezone.utc) + timedelta(seconds=offset)
+
+    def monotonic(self) -> float:
+        """`time.monotonic()` plus the offset."""
+        with self._lock:
+            offset = self._offset
+        return time.monotonic() + offset
+
+    def advance(self, seconds: float) -> None:
+        """Jump `seconds` (>= 0) ahead."""
+        if seconds < 0:
+            raise ValueError("a clock does not go backwards")
+        with self._lock:
+            self._offset += seconds
 
 
 SYSTEM: Clock = SystemClock()

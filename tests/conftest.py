@@ -1,8 +1,12 @@
-"""Shared fixtures: a real app on a real SQLite file (migrations applied as in production), tokens, cases."""
+"""Shared fixtures: a real app on a real SQLite file (migrations applied as in production), tokens, cases.
+
+Each test gets its own database, copied from one migrated template (migrating per test cost more than most
+tests), and its own clock: time moves only when a test advances it.
+"""
 
 from __future__ import annotations
 
-import json
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -12,21 +16,39 @@ from fastapi.testclient import TestClient
 from sqlmodel import Session
 
 from app.auth import create_token
+from app.clock import OffsetClock
 from app.config import Settings
+from app.db import upgrade
 from app.main import create_app
+from tests.support import CASES
 
-CASES: dict[str, Any] = json.loads((Path(__file__).resolve().parent.parent / "app" / "paper_cases.json")
-                                   .read_text())["cases"]
+
+@pytest.fixture(scope="session")
+def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A database at head, made once per run; tests start from a copy."""
+    db = tmp_path_factory.mktemp("template") / "veriros.db"
+    upgrade(f"sqlite:///{db}")
+    return db
 
 
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
-    return Settings(data_dir=tmp_path / "data")
+def settings(tmp_path: Path, migrated_template: Path) -> Settings:
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copyfile(migrated_template, data / "veriros.db")
+    return Settings(data_dir=data)
 
 
 @pytest.fixture
-def client(settings: Settings) -> Iterator[TestClient]:
-    app = create_app(settings)
+def clock() -> OffsetClock:
+    """The app's clock: real time (so certificates verify offline and keep their issue order) that a test
+    moves ahead with `clock.advance(seconds)` instead of sleeping."""
+    return OffsetClock()
+
+
+@pytest.fixture
+def client(settings: Settings, clock: OffsetClock) -> Iterator[TestClient]:
+    app = create_app(settings, clock=clock)
     with TestClient(app, base_url="http://127.0.0.1") as c:
         yield c
 

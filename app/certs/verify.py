@@ -97,7 +97,8 @@ def _check_claims(p: Mapping[str, Any]) -> None:
         raise VerificationFailed('claims: pta.hash must be "sha256:" and 64 lowercase hex digits')
 
 
-def _parse_jobs(raw: list[Any]) -> list[Job]:
+def parse_jobs(raw: list[Any]) -> list[Job]:
+    """The job list of a certificate's schedulability property, checked (unique ids, numbers in range)."""
     jobs: list[Job] = []
     seen: set[str] = set()
     if not raw:
@@ -123,7 +124,7 @@ def _parse_jobs(raw: list[Any]) -> list[Job]:
     return jobs
 
 
-def _check_schedule(jobs: Sequence[Job], raw_jobs: list[Any], raw_schedule: list[Any]) -> list[Decimal]:
+def check_schedule(jobs: Sequence[Job], raw_jobs: list[Any], raw_schedule: list[Any]) -> list[Decimal]:
     """Check the pieces and the per-job finish/slack against the job list; return each job's slack."""
     index = {j.id: i for i, j in enumerate(jobs)}
     received = [Decimal(0)] * len(jobs)
@@ -229,7 +230,7 @@ def _certificate_summary(vt: VerifiedToken) -> dict[str, Any]:
         ctx.traps[Inexact] = True
         ctx.traps[Rounded] = True
         try:
-            jobs = _parse_jobs(raw_jobs)
+            jobs = parse_jobs(raw_jobs)
         except (Inexact, Rounded, InvalidOperation):
             raise VerificationFailed("job values could not be compared exactly") from None
         actual_hash = jobset_sha256(jobs)
@@ -238,7 +239,7 @@ def _certificate_summary(vt: VerifiedToken) -> dict[str, Any]:
                 f"jobset_sha256 mismatch: bindings say {claimed_hash}, the job list hashes to {actual_hash}"
             )
         try:
-            slacks = _check_schedule(jobs, raw_jobs, raw_schedule)
+            slacks = check_schedule(jobs, raw_jobs, raw_schedule)
         except (Inexact, Rounded, InvalidOperation):
             raise VerificationFailed("schedule arithmetic could not be done exactly") from None
         least = min(slacks)

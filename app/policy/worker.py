@@ -33,6 +33,7 @@ from decimal import Decimal
 
 from sqlalchemy.engine import Connection, Engine
 
+from app.clock import SYSTEM, Clock
 from app.ledger import repository as repo
 from app.ledger.facts import CertMeta, cert_metas
 from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
@@ -73,7 +74,7 @@ class PolicyWorker:
 
     def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
                  lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
-                 clock: Callable[[], float] = time.time, listeners: AppendListeners | None = None) -> None:
+                 clock: Clock = SYSTEM, listeners: AppendListeners | None = None) -> None:
         self.engine = engine
         self.listeners = listeners if listeners is not None else AppendListeners()
         self.read_engine = read_engine or engine
@@ -89,6 +90,7 @@ class PolicyWorker:
         self._lease_until = 0.0
         self._next_timer = 0.0
         self._unregister: Callable[[], None] | None = None
+        self._progress = threading.Condition()
         self.passes = 0
 
     # ------------------------------------------------------------------------------------------------ lifecycle
@@ -136,6 +138,8 @@ class PolicyWorker:
                 log.exception("policy worker pass failed; retrying")
                 res = PassResult()
                 self._stop.wait(0.5)
+            with self._progress:
+                self._progress.notify_all()
             if res.entries == 0:
                 self._wake.wait(self.poll_s if self.has_lease() else min(1.0, self.lease_s / 3))
                 self._wake.clear()
@@ -143,12 +147,33 @@ class PolicyWorker:
 
     # ------------------------------------------------------------------------------------------------ lease
 
+    def wait_for(self, seq: int, timeout: float = 10.0) -> bool:
+        """Block until the running loop has applied the ledger up to `seq` (False after `timeout` seconds).
+
+        For callers that must read a status after posting (tests, tools): it waits on the loop's own progress
+        signal instead of polling.
+        """
+        deadline = time.monotonic() + timeout
+        with self._progress:
+            while True:
+                with self.read_engine.connect() as conn:
+                    if repo.worker_cursor(conn)[0] >= seq:
+                        return True
+                left = deadline - time.monotonic()
+                if left <= 0 or self._thread is None or not self._thread.is_alive():
+                    return False
+                self._progress.wait(left)
+
+    def _now_s(self) -> float:
+        return self.clock.now().timestamp()
+
     def has_lease(self) -> bool:
-        return self.clock() < self._lease_until
+        """Whether this worker holds the lease (by its clock)."""
+        return self._now_s() < self._lease_until
 
     def ensure_lease(self) -> bool:
         """Take or renew the lease when a third of it has passed; True while this worker holds it."""
-        now = self.clock()
+        now = self._now_s()
         if now < self._lease_until - 2 * self.lease_s / 3:
             return True
         with self.engine.begin() as conn:
@@ -168,9 +193,9 @@ class PolicyWorker:
                 res = self._evidence_pass()
                 # Timers run on their own schedule, backlog or not: under steady evidence from other robots a
                 # silent robot's certificate must still turn stale (SPEC §7).
-                if self.clock() >= self._next_timer:
+                if self._now_s() >= self._next_timer:
                     res.transitions += self._timer_pass()
-                    self._next_timer = self.clock() + self.timer_every_s
+                    self._next_timer = self._now_s() + self.timer_every_s
                 self.passes += 1
                 return res
             except _Retry:
@@ -220,7 +245,7 @@ class PolicyWorker:
             with wc.begin():
                 self._fence(wc, cursor)
                 before = repo.head(wc).seq
-                recorded_at = format_recorded_at(datetime.fromtimestamp(self.clock(), timezone.utc))
+                recorded_at = format_recorded_at(self.clock.now())
                 updates: list[tuple[StoredStatus, int, str | None]] = []
                 for cid in sorted(cert_ids):
                     old = stored.get(cid)
@@ -237,7 +262,7 @@ class PolicyWorker:
 
     def _fence(self, wc: Connection, cursor: int) -> None:
         """Inside the write transaction: still our lease (renewed here) and nobody moved the cursor."""
-        now = self.clock()
+        now = self._now_s()
         if not repo.try_lease(wc, self.holder, now, now + self.lease_s,
                               format_recorded_at(datetime.fromtimestamp(now, timezone.utc))):
             self._lease_until = 0.0
@@ -254,7 +279,7 @@ class PolicyWorker:
         return s
 
     def _timer_pass(self) -> int:
-        now = datetime.fromtimestamp(self.clock(), timezone.utc)
+        now = self.clock.now()
         with self.read_engine.connect() as rc:
             due = repo.due_stale(rc, format_recorded_at(now), 500)
             if not due:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from datetime import datetime, timedelta
 from decimal import Decimal
 from typing import Any
@@ -11,6 +10,7 @@ from fastapi.testclient import TestClient
 
 from app import jsonio
 from app.certs.verify import verify_signed_document
+from app.clock import OffsetClock
 
 D = Decimal
 JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]
@@ -36,14 +36,12 @@ def send(client: TestClient, cert: dict[str, Any], robot: dict[str, str], tuples
     return seq
 
 
-def status_after(client: TestClient, cert_id: str, seq: int, timeout: float = 5) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while True:
-        st: dict[str, Any] = client.get(f"/v1/certificates/{cert_id}/status").json()
-        if st["evaluated_through"] >= seq or time.monotonic() > deadline:
-            assert st["evaluated_through"] >= seq, st
-            return st
-        time.sleep(0.01)
+def status_after(client: TestClient, cert_id: str, seq: int, timeout: float = 10) -> dict[str, Any]:
+    """The status once the app's worker has applied the ledger up to `seq` (it signals its progress)."""
+    assert client.app.state.worker.wait_for(seq, timeout)  # type: ignore[attr-defined]
+    st: dict[str, Any] = client.get(f"/v1/certificates/{cert_id}/status").json()
+    assert st["evaluated_through"] >= seq, st
+    return st
 
 
 def leg(seq: int, robustness: str) -> dict[str, Any]:
@@ -177,9 +175,10 @@ def test_recertify_rejected_leaves_the_old_certificate_alone(client: TestClient,
     assert bad.status_code == 422
 
 
-def test_expired_is_computed_when_queried(client: TestClient, auth: Any) -> None:
+def test_expired_is_computed_when_queried(client: TestClient, auth: Any, clock: OffsetClock) -> None:
     cert = admit(client, auth, validity_s=1)
-    time.sleep(1.2)
+    assert client.get(f"/v1/certificates/{cert['id']}/status").json()["status"] == "valid"
+    clock.advance(1.2)
     st = client.get(f"/v1/certificates/{cert['id']}/status").json()
     assert (st["status"], st["reason"]) == ("expired", "expired")
     exp = datetime.fromisoformat(st["since"])

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.certs.verify import _check_schedule, _parse_jobs
+from app.certs.verify import check_schedule, parse_jobs
 from app.gate.model import Job, JobSet
 from app.gate.repair import apply_hint
 from app.gate.service import Admitted, GateOptions, Rejected, decide
@@ -70,7 +70,7 @@ def check_decision(js: JobSet) -> str:
                     for i, j in enumerate(js.jobs)]
         sched = [{"job": js.jobs[p.job].id, "start": js.dec(p.start), "end": js.dec(p.end)}
                  for p in dec.analysis.schedule]
-        _check_schedule(_parse_jobs(raw_jobs), raw_jobs, sched)      # raises on an invalid witness
+        check_schedule(parse_jobs(raw_jobs), raw_jobs, sched)      # raises on an invalid witness
         for i in range(len(js)):                                      # wcet_margin: exactly how far C_i may grow
             m = Fraction(js.dec(dec.analysis.wcet_margin[i]))
             grown = list(rows(js))

@@ -6,12 +6,10 @@ reference EDF walks event times with plain lists; neither shares code or integer
 
 from __future__ import annotations
 
-import json
 import random
 from collections.abc import Sequence
 from decimal import Decimal
 from fractions import Fraction
-from pathlib import Path
 from typing import NamedTuple
 
 import pytest
@@ -21,11 +19,7 @@ from hypothesis import strategies as st
 from app.gate import pdc
 from app.gate.model import Job, JobSet
 from app.numbers import canonical_text
-
-FIXTURES = Path(__file__).resolve().parents[2] / "app" / "paper_cases.json"  # the repository's copy of
-if not FIXTURES.exists():  # shared/fixtures/paper_cases.json; else shared/ beside the checkout
-    FIXTURES = Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "paper_cases.json"
-
+from tests.support import exact_cases
 
 # --------------------------------------------------------------------------------------------------
 # Independent reference
@@ -187,7 +181,7 @@ def make(rows: Sequence[tuple[object, object, object]]) -> JobSet:
 
 
 def paper_case(name: str) -> JobSet:
-    case = json.loads(FIXTURES.read_text(), parse_float=Decimal)["cases"][name]
+    case = exact_cases()[name]
     return JobSet.of(Job(j["id"], Decimal(j["release"]), Decimal(j["wcet"]), Decimal(j["deadline"]))
                      for j in case["request"]["jobs"])
 

@@ -6,7 +6,6 @@ import json
 import math
 from datetime import datetime, timedelta, timezone
 from decimal import Decimal, localcontext
-from pathlib import Path
 from statistics import NormalDist
 from typing import Any
 
@@ -43,10 +42,10 @@ from app.policy.rules import (
     wilson_z,
     wilson_z2,
 )
+from tests.support import CASES
 
 D = Decimal
-FIXTURES = json.loads((Path(__file__).resolve().parents[3] / "shared" / "fixtures" / "paper_cases.json")
-                      .read_text())["cases"]
+FIXTURES = CASES
 T0 = datetime(2025, 12, 13, 12, 0, 0, tzinfo=timezone.utc)
 
 

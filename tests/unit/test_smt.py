@@ -11,7 +11,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from decimal import Decimal
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 import cvc5
@@ -22,9 +21,9 @@ from hypothesis import strategies as st
 
 from app.gate import pdc, smt
 from app.gate.model import Job, JobSet
+from tests.support import exact_cases
 
-CASES: dict[str, Any] = json.loads((Path(__file__).resolve().parents[2] / "app" / "paper_cases.json").read_text(),
-                                   parse_float=Decimal)["cases"]
+CASES: dict[str, Any] = exact_cases()
 TIMEOUT_MS = 20_000  # generous: these checks must answer, not time out, on a loaded CI machine
 
 

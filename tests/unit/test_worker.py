@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
+from datetime import timedelta
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -15,6 +15,7 @@ from app import jsonio
 from app.certificates.schemas import AdmissionRequest
 from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
+from app.clock import ManualClock
 from app.config import Settings
 from app.db import make_engine, upgrade
 from app.errors import InvalidInput
@@ -36,9 +37,10 @@ class Env:
         self.read = make_engine(self.url, begin="DEFERRED")
         self.keystore = KeyStore(path)
         self.keystore.ensure()
-        self.ledger = Ledger(self.engine, self.read)
+        self.clock = ManualClock()          # admission, ingestion, expiry and the worker all read this one
+        self.ledger = Ledger(self.engine, self.read, clock=self.clock)
         self.lifecycle = Lifecycle(self.engine, self.read, self.keystore, self.ledger,
-                                   Settings(data_dir=path, ca_name="test", max_jobs=10))
+                                   Settings(data_dir=path, ca_name="test", max_jobs=10), clock=self.clock)
 
     def admit(self, robot: str, **extra: Any) -> dict[str, Any]:
         req = {"robot_id": robot, "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], **extra}
@@ -56,9 +58,10 @@ class Env:
 
     def status(self, cert: dict[str, Any]) -> Any:
         with self.read.connect() as conn:
-            return read_status(conn, cert["id"])
+            return read_status(conn, cert["id"], self.clock.now())
 
     def worker(self, **kw: Any) -> PolicyWorker:
+        kw.setdefault("clock", self.clock)
         return PolicyWorker(self.engine, self.read, listeners=self.ledger.listeners, **kw)
 
     def snapshot(self) -> tuple[list[Any], list[Any], int]:
@@ -210,11 +213,11 @@ def test_a_lapsed_lease_is_taken_over_and_the_old_holder_is_fenced(env: Env) -> 
     cert = env.admit("r1")
     w1 = env.worker(lease_s=30)
     w1.run_once()
-    later = env.worker(lease_s=30, clock=lambda: time.time() + 60)
+    later = env.worker(lease_s=30, clock=ManualClock(env.clock.now() + timedelta(seconds=60)))
     env.post(cert, [timing(1, "0")])
     assert later.run_once().entries > 0  # w1's lease has lapsed on `later`'s clock
     env.post(cert, [timing(2, "0")])
-    w1._lease_until = time.time() + 30  # w1 still believes it holds the lease ...
+    assert w1.has_lease()              # w1's clock has not moved: it still believes it holds the lease ...
     assert w1.run_once().entries == 0  # ... but the write transaction's fence refuses it
     assert not w1.has_lease()
     _, entries, _ = env.snapshot()
@@ -247,7 +250,7 @@ def test_stale_evidence_timer(env: Env) -> None:
     w = env.worker(timer_every_s=0)
     w.drain()
     assert env.status(cert).status == "valid"
-    time.sleep(0.25)
+    env.clock.advance(0.25)
     w.run_once()
     st = env.status(cert)
     assert (st.status, st.reason) == ("degraded", "stale_evidence")
@@ -263,7 +266,7 @@ def test_a_silent_robot_turns_stale_while_others_keep_the_worker_busy(env: Env) 
     busy = env.admit("chatty", policy={"stale_after_s": D("0.2"), "k": 1})
     w = env.worker(timer_every_s=0, batch=1)          # one entry a pass: there is always a backlog below
     w.drain()
-    time.sleep(0.25)
+    env.clock.advance(0.25)
     env.post(busy, [timing(i, "5") for i in range(1, 6)])
     w.run_once()                                       # applies one of chatty's tuples; 4 are still pending
     assert env.status(silent).reason == "stale_evidence"     # the timer did not wait for the backlog
@@ -290,9 +293,7 @@ def test_thread_loop_wakes_on_append(env: Env) -> None:
     w = env.worker(poll_s=5).start()
     try:
         res = env.post(cert, [timing(1, "0")])
-        deadline = time.monotonic() + 3
-        while env.status(cert).evaluated_through < res.ledger_head.seq and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert w.wait_for(res.ledger_head.seq, timeout=3)   # woken by the append, not by its 5 s poll
         assert env.status(cert).status == "degraded"
     finally:
         w.stop()
