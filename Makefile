@@ -15,8 +15,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/veriros demo
 
+# Hypothesis runs derandomized here (profile `ci`, tests/conftest.py); VERIROS_HYPOTHESIS_PROFILE=dev explores.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	VERIROS_HYPOTHESIS_PROFILE=$${VERIROS_HYPOTHESIS_PROFILE:-ci} $(BIN)/python -m pytest -q
 
 # Fault and load runs against a real `veriros serve` (tests/soak, not part of `make test`). Bounded: the load
 # test runs VERIROS_SOAK_SECONDS (default 60), each fault run VERIROS_SOAK_KILLS SIGKILLs (default 3).

@@ -57,6 +57,23 @@ class LocalServer:
         return subprocess.run([VERIROS, *args], capture_output=True, text=True, timeout=timeout, env=self.env)
 
     def token(self, role: str, robot_id: str | None = None) -> str:
+        """A new API token, written straight into the server's database (no `veriros` process to start)."""
+        from sqlmodel import Session
+
+        from app.auth import create_token
+        from app.config import Settings
+        from app.db import make_engine
+
+        engine = make_engine(Settings(data_dir=self.data_dir).database_url)
+        try:
+            with Session(engine) as s:
+                token, _ = create_token(s, role, robot_id)
+        finally:
+            engine.dispose()
+        return token
+
+    def cli_token(self, role: str, robot_id: str | None = None) -> str:
+        """A new API token made the way an operator makes one: `veriros token create`."""
         args = ["token", "create", "--role", role, "--data-dir", str(self.data_dir)]
         if robot_id:
             args += ["--robot-id", robot_id]

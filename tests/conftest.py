@@ -6,6 +6,7 @@ tests), and its own clock: time moves only when a test advances it.
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -13,6 +14,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from hypothesis import settings as hypothesis_settings
 from sqlmodel import Session
 
 from app.auth import create_token
@@ -21,6 +23,13 @@ from app.config import Settings
 from app.db import upgrade
 from app.main import create_app
 from tests.support import CASES
+
+# Hypothesis: `ci` is derandomized (the same examples every run, so a red run is reproducible and a green one
+# stays green); `dev`, the default for a bare pytest, explores new examples each run. `make test` and .ci/run
+# select `ci` through VERIROS_HYPOTHESIS_PROFILE.
+hypothesis_settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
+hypothesis_settings.register_profile("dev", deadline=None)
+hypothesis_settings.load_profile(os.environ.get("VERIROS_HYPOTHESIS_PROFILE", "dev"))
 
 
 @pytest.fixture(scope="session")

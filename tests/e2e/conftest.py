@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
@@ -14,9 +13,11 @@ Server = LocalServer
 __all__ = ["VERIROS", "Server", "free_port", "server"]
 
 
-@pytest.fixture
-def server(tmp_path: Path) -> Iterator[Server]:
-    srv = Server(tmp_path / "ca").start()
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server per test module (starting one costs seconds); tests that kill or share a data directory
+    between processes start their own `Server`."""
+    srv = Server(tmp_path_factory.mktemp("ca")).start()
     try:
         yield srv
     finally:

@@ -68,7 +68,7 @@ def test_admit_rejection_prints_core_and_hints(server: Server, tmp_path: Path) -
 
 
 def test_token_made_while_serving_works_at_once_and_revocation_is_immediate(server: Server, tmp_path: Path) -> None:
-    token = server.token("auditor")
+    token = server.cli_token("auditor")           # the one token made through the CLI
     with server.client(token) as c:
         assert c.get("/v1/certificates").status_code == 200
     tid = token.split(".")[0].removeprefix("vr_")
