@@ -1,7 +1,7 @@
 """Tables of the CA itself: API tokens, certificates and idempotency records.
 
 The schema comes from migrations/ only; these declarations match it column for column (types included), which
-tests/unit/test_migrations.py checks with Alembic's autogenerate comparison.
+tests/unit/test_db.py checks with Alembic's autogenerate comparison.
 """
 
 from __future__ import annotations

@@ -71,7 +71,8 @@ def world(client: TestClient, auth: Callable[..., dict[str, str]], settings: Set
                   auth("robot", CASES["A"]["request"]["robot_id"]))
     assert r.status_code == 202, r.text
     robot = auth("robot", CASES["A"]["request"]["robot_id"])
-    time.sleep(0.05)  # let the worker settle its status row before the snapshot
+    # the worker settles the status row before the snapshot
+    assert client.app.state.worker.wait_for(r.json()["ledger_head"]["seq"])  # type: ignore[attr-defined]
     api = TestClient(client.app, base_url="http://127.0.0.1", raise_server_exceptions=False)
     yield World(api, fleet, robot, cert, settings.data_dir, snapshot(settings.data_dir))
 

@@ -17,7 +17,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -74,13 +73,11 @@ def check_durable(client: TestClient, fleet: dict[str, str], auditor: dict[str, 
 
 
 def wait_evaluated(client: TestClient, cert_id: str, seq: int, timeout: float = 20) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while True:
-        st: dict[str, Any] = client.get(f"/v1/certificates/{cert_id}/status").json()
-        if st.get("evaluated_through", -1) >= seq or time.monotonic() > deadline:
-            assert st.get("evaluated_through", -1) >= seq, st
-            return st
-        time.sleep(0.02)
+    """The status once the app's worker has applied the ledger up to `seq` (after any retried pass)."""
+    assert client.app.state.worker.wait_for(seq, timeout)  # type: ignore[attr-defined]
+    st: dict[str, Any] = client.get(f"/v1/certificates/{cert_id}/status").json()
+    assert st.get("evaluated_through", -1) >= seq, st
+    return st
 
 
 @contextmanager
@@ -270,8 +267,7 @@ def test_a_real_full_disk_answers_503_and_recovers_when_space_returns(tiny_fs: P
         assert full >= 6, "the disk never filled up; the test proved nothing"
         assert api.get(f"/v1/certificates/{cert['id']}/status").status_code == 200
         assert api.get("/healthz").status_code == 200
-        filler.unlink()  # space returns
-        time.sleep(0.6)  # the worker retries its failed pass after 0.5 s
+        filler.unlink()  # space returns; the worker retries its failed pass by itself (wait_evaluated below)
         r = post_json(api, f"/v1/certificates/{cert['id']}/evidence", {"tuples": [leg_tuple(cert, 1)]}, robot)
         assert r.status_code == 202, r.text
         seen.admitted(admit(api, fleet, CASES["A"]["request"])["id"])
