@@ -1,0 +1,132 @@
+"""The ledger table in SQLite: append-only triggers, chain extension, tamper detection, concurrent appenders."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from decimal import Decimal
+from pathlib import Path
+
+import pytest
+from sqlalchemy.engine import Engine
+
+from app.cli import main as cli_main
+from app.db import make_engine, upgrade
+from app.ledger import repository
+from app.ledger.hashing import (
+    canonical_body,
+)
+
+D = Decimal
+T = "2025-12-13T12:00:00.000000Z"
+
+
+# ---------------------------------------------------------------------------------------------------- SQLite
+
+
+@pytest.fixture
+def db(tmp_path: Path) -> tuple[str, Engine]:
+    url = f"sqlite:///{tmp_path / 'veriros.db'}"
+    upgrade(url)
+    return url, make_engine(url)
+
+
+def _append(engine: Engine, n: int, start: int = 0) -> None:
+    with engine.connect() as conn, conn.begin():
+        repository.append(conn, [("evidence", "c", canonical_body({"i": start + i})) for i in range(n)], T)
+
+
+def test_append_only_triggers_exist_after_upgrade_head(db: tuple[str, Engine]) -> None:
+    with db[1].connect() as conn:
+        names = set(repository.triggers(conn))
+    assert set(repository.APPEND_ONLY_TRIGGERS) <= names
+
+
+def test_update_and_delete_are_refused(db: tuple[str, Engine], tmp_path: Path) -> None:
+    _append(db[1], 3)
+    raw = sqlite3.connect(tmp_path / "veriros.db")
+    with pytest.raises(sqlite3.DatabaseError, match="append-only: UPDATE refused"):
+        raw.execute("UPDATE ledger_entries SET body = '{}' WHERE seq = 2")
+    with pytest.raises(sqlite3.DatabaseError, match="append-only: DELETE refused"):
+        raw.execute("DELETE FROM ledger_entries WHERE seq = 3")
+    raw.execute("INSERT INTO evidence_index VALUES ('c', 1, 1)")
+    with pytest.raises(sqlite3.DatabaseError, match="evidence_index is append-only"):
+        raw.execute("UPDATE evidence_index SET ledger_seq = 2")
+    with pytest.raises(sqlite3.DatabaseError, match="evidence_index is append-only"):
+        raw.execute("DELETE FROM evidence_index")
+    raw.close()
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 3, "first_bad_seq": None}
+
+
+def test_inserts_that_do_not_extend_the_head_are_refused(db: tuple[str, Engine], tmp_path: Path) -> None:
+    _append(db[1], 2)
+    with db[1].connect() as conn:
+        h = repository.head(conn)
+    raw = sqlite3.connect(tmp_path / "veriros.db")
+    for seq, prev in [(2, "0" * 64), (4, h.hash), (3, "0" * 64)]:
+        with pytest.raises(sqlite3.DatabaseError, match="extend the chain"):
+            raw.execute("INSERT INTO ledger_entries VALUES (?, 'x', NULL, '{}', ?, ?, ?)", (seq, T, prev, "f" * 64))
+    raw.close()
+
+
+def test_a_row_edited_behind_the_databases_back_is_found(db: tuple[str, Engine], tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    _append(db[1], 5)
+    data_dir = tmp_path
+    assert cli_main(["ledger", "verify", "--data-dir", str(data_dir)]) == 0
+    assert json.loads(capsys.readouterr().out) == {"ok": True, "entries": 5, "first_bad_seq": None}
+    raw = sqlite3.connect(tmp_path / "veriros.db")
+    raw.execute("DROP TRIGGER ledger_entries_no_update")
+    raw.execute("""UPDATE ledger_entries SET body = '{"i":30}' WHERE seq = 3""")
+    raw.commit()
+    raw.close()
+    assert cli_main(["ledger", "verify", "--data-dir", str(data_dir)]) == 1
+    captured = capsys.readouterr()
+    assert json.loads(captured.out) == {"ok": False, "entries": 5, "first_bad_seq": 3}
+    assert "seq 3" in captured.err
+
+
+def test_a_deleted_row_is_found(db: tuple[str, Engine], tmp_path: Path) -> None:
+    _append(db[1], 5)
+    raw = sqlite3.connect(tmp_path / "veriros.db")
+    raw.execute("DROP TRIGGER ledger_entries_no_delete")
+    raw.execute("DELETE FROM ledger_entries WHERE seq = 4")
+    raw.commit()
+    raw.close()
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": False, "entries": 4, "first_bad_seq": 4}
+
+
+def test_concurrent_appenders_never_fork_the_chain(db: tuple[str, Engine]) -> None:
+    url = db[0]
+    engines = [make_engine(url) for _ in range(4)]
+    errors: list[BaseException] = []
+
+    def run(i: int) -> None:
+        try:
+            for k in range(25):
+                _append(engines[i], 3, start=1000 * i + 10 * k)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 300, "first_bad_seq": None}
+        assert repository.head(conn).seq == 300
+
+
+def test_empty_ledger_head_and_range(db: tuple[str, Engine]) -> None:
+    with db[1].connect() as conn:
+        assert repository.head(conn).to_dict() == {"seq": 0, "hash": "0" * 64}
+        assert repository.read_range(conn, 1, 10) == []
+    _append(db[1], 7)
+    with db[1].connect() as conn:
+        assert [e.seq for e in repository.read_range(conn, 3, 2)] == [3, 4]
+        assert [e.seq for e in repository.iter_entries(conn, 2, chunk=2)] == [2, 3, 4, 5, 6, 7]
