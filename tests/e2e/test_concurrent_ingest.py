@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+import sqlite3
 import threading
 import time
 from pathlib import Path
@@ -145,8 +146,9 @@ def test_a_standalone_worker_serves_an_api_process_without_one(tmp_path: Path) -
 
         anyone = srv.client()
         head = send(1, 0)
-        time.sleep(0.3)
         assert anyone.get(f"/v1/certificates/{cert['id']}/status").json()["evaluated_through"] < head  # no worker
+        with sqlite3.connect(srv.data_dir / "veriros.db") as raw:   # ... and none ever took the lease
+            assert raw.execute("SELECT cursor, holder FROM policy_worker").fetchone() == (0, None)
         w1 = worker()
         assert evaluated(cert["id"], head, anyone)["status"] == "degraded"
         second = worker()  # waits: the first holds the lease

@@ -83,13 +83,14 @@ def test_sigkill_during_ingestion(tmp_path: Path) -> None:
                     return  # the server died under us: this batch was not acknowledged
                 assert r.status_code == 202, r.text
                 acked[i].update(range(b * BATCH, (b + 1) * BATCH))
+                if sum(map(len, acked)) >= 4000:
+                    enough.set()
 
+    enough = threading.Event()
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(4)]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 20
-    while sum(map(len, acked)) < 4000 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    enough.wait(timeout=20)   # the robots signal once 4000 tuples are acknowledged
     srv.kill()  # SIGKILL: no shutdown, no flush, the worker dies mid-pass too
     stop.set()
     for t in threads:
