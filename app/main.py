@@ -125,7 +125,8 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
                                         settings, clock=clock)
         if run_worker:  # the policy worker (a lease keeps one active per database)
             app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
-                                            listeners=app.state.ledger.listeners, clock=clock).start()
+                                            listeners=app.state.ledger.listeners, clock=clock,
+                                            facts=app.state.ledger.cert_facts).start()
             extras.append(app.state.worker)
         try:
             yield

@@ -1,7 +1,7 @@
 """The ledger as one object per database, built in the app's lifespan (or by a test, a CLI command, a bench).
 
-It owns what must be shared by every request of a process: the group committer (one per write engine), the
-append listeners that wake the policy worker, and the long-lived status reader. Nothing here is global, so two
+It owns what must be shared by every request of a process: the certificate-facts cache, the group committer
+(one per write engine), the append listeners that wake the policy worker, and the long-lived status reader. Nothing here is global, so two
 apps (or two tests) in one process never share a committer or a wake-up list.
 """
 
@@ -14,7 +14,7 @@ from sqlalchemy.engine import Engine
 
 from app.clock import SYSTEM, Clock
 from app.ledger.evidence import authorize_robot, prepare_evidence
-from app.ledger.facts import CertMeta, cert_meta_of
+from app.ledger.facts import CertFacts, CertMeta
 from app.ledger.ingest import AppendListeners, GroupCommitter
 from app.ledger.models import IngestResult, StatusView
 from app.ledger.status import StatusReader
@@ -27,13 +27,14 @@ class Ledger:
         self.engine = engine
         self.read_engine = read_engine or engine
         self.clock = clock
+        self.cert_facts = CertFacts()
         self.listeners = AppendListeners()
         self.committer = GroupCommitter(engine, self.listeners, clock)
         self.status_reader = StatusReader(self.read_engine, clock)
 
     def facts(self, cert_id: str) -> CertMeta:
         """The certificate's immutable facts, or NotFound."""
-        return cert_meta_of(self.read_engine, cert_id)
+        return self.cert_facts.get_from(self.read_engine, cert_id)
 
     def post_evidence(self, cert_id: str, role: str, robot_id: str | None, body: Any) -> IngestResult:
         """Authorize (only the certificate's robot), validate (nothing locked yet), then store and commit."""

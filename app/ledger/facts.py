@@ -1,7 +1,7 @@
 """Certificate facts the ledger needs (robot, PTA hash, policy, property kinds), read once and cached.
 
-Certificates never change after issuance, so the cache never goes stale; it is keyed by database URL so
-several databases in one process (tests) never mix.
+Certificates never change after issuance, so a cache never goes stale; each `Ledger` (one per database) and
+each worker holds its own `CertFacts`, so several databases in one process (tests) never mix.
 """
 
 from __future__ import annotations
@@ -66,9 +66,6 @@ class LRU:
                 self._d.popitem(last=False)
 
 
-_META = LRU(20000)
-
-
 def meta_from_row(cert_id: str, robot_id: str, pta_hash: str, config_sha256: str | None, issued_at: Any,
                   expires_at: Any, payload_json: str) -> CertMeta:
     """The facts of one `certificates` row."""
@@ -87,29 +84,36 @@ def meta_from_row(cert_id: str, robot_id: str, pta_hash: str, config_sha256: str
 
 
 def cert_meta(conn: Connection, cert_id: str) -> CertMeta:
-    """The certificate's facts (cached: certificates never change after issuance), or NotFound."""
-    key = (str(conn.engine.url), cert_id)
-    m: CertMeta | None = _META.get(key)
-    if m is not None:
-        return m
+    """The certificate's facts read from its row (uncached), or NotFound."""
     rows = conn.exec_driver_sql("SELECT id, robot_id, pta_hash, config_sha256, issued_at, expires_at, payload_json "
                                 "FROM certificates WHERE id = ?", (cert_id,)).fetchall()
     if not rows:
         raise NotFound(f"no certificate {cert_id}", field="id")
-    m = meta_from_row(*rows[0])
-    _META.put(key, m)
-    return m
+    return meta_from_row(*rows[0])
 
 
-def cert_meta_of(engine: Engine, cert_id: str) -> CertMeta:
-    """`cert_meta` that opens a read connection only on a cache miss."""
-    m: CertMeta | None = _META.get((str(engine.url), cert_id))
-    if m is not None:
+class CertFacts:
+    """A cache of certificate facts for one database (certificates never change after issuance)."""
+
+    def __init__(self, size: int = 20000) -> None:
+        self._lru = LRU(size)
+
+    def get(self, conn: Connection, cert_id: str) -> CertMeta:
+        """The facts, from the cache or read on `conn`; NotFound for an unknown id."""
+        m: CertMeta | None = self._lru.get(cert_id)
+        if m is None:
+            m = cert_meta(conn, cert_id)
+            self._lru.put(cert_id, m)
         return m
-    with engine.connect() as conn:
-        return cert_meta(conn, cert_id)
 
+    def get_from(self, engine: Engine, cert_id: str) -> CertMeta:
+        """`get`, opening a read connection on `engine` only on a cache miss."""
+        m: CertMeta | None = self._lru.get(cert_id)
+        if m is not None:
+            return m
+        with engine.connect() as conn:
+            return self.get(conn, cert_id)
 
-def cert_metas(conn: Connection, cert_ids: set[str]) -> dict[str, CertMeta]:
-    """`cert_meta` for each id."""
-    return {cid: cert_meta(conn, cid) for cid in cert_ids}
+    def many(self, conn: Connection, cert_ids: set[str]) -> dict[str, CertMeta]:
+        """`get` for each id."""
+        return {cid: self.get(conn, cid) for cid in cert_ids}

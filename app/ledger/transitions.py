@@ -74,11 +74,10 @@ def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason:
 
     Returns False when the certificate was already revoked (it keeps its first reason; nothing is written).
     """
+    meta = cert_meta(conn, cert_id)                     # NotFound for an unknown id
     stored = repo.load_status(conn, cert_id)
     if stored is None:
-        cert_meta(conn, cert_id)
         raise NotFound(f"certificate {cert_id} has no status", field="id")
-    meta = cert_meta(conn, cert_id)
     state = rules.state_from_json(json.loads(stored.state_json))
     new_state, tr = rules.revoke(state, reason, cause or {"kind": "manual"}, detail)
     if tr is None:

@@ -35,7 +35,7 @@ from sqlalchemy.engine import Connection, Engine
 
 from app.clock import SYSTEM, Clock
 from app.ledger import repository as repo
-from app.ledger.facts import CertMeta, cert_metas
+from app.ledger.facts import CertFacts, CertMeta
 from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
 from app.ledger.ingest import KIND_EVIDENCE, AppendListeners
 from app.ledger.models import StoredStatus
@@ -74,8 +74,10 @@ class PolicyWorker:
 
     def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
                  lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
-                 clock: Clock = SYSTEM, listeners: AppendListeners | None = None) -> None:
+                 clock: Clock = SYSTEM, listeners: AppendListeners | None = None,
+                 facts: CertFacts | None = None) -> None:
         self.engine = engine
+        self.facts = facts if facts is not None else CertFacts()
         self.listeners = listeners if listeners is not None else AppendListeners()
         self.read_engine = read_engine or engine
         self.poll_s = poll_s
@@ -223,7 +225,7 @@ class PolicyWorker:
                 return PassResult()
             cert_ids = {e.certificate_id for e in entries if e.kind == KIND_EVIDENCE and e.certificate_id}
             stored = repo.load_statuses(rc, sorted(cert_ids))
-            metas = cert_metas(rc, cert_ids)
+            metas = self.facts.many(rc, cert_ids)
             rc.rollback()
         states: dict[str, rules.CertState] = {}
         for cid in cert_ids:
@@ -285,7 +287,7 @@ class PolicyWorker:
             if not due:
                 return 0
             cursor = repo.worker_cursor(rc)[0]
-            metas = cert_metas(rc, {d.certificate_id for d in due})
+            metas = self.facts.many(rc, {d.certificate_id for d in due})
             rc.rollback()
         n = 0
         with self.engine.connect() as wc:
