@@ -15,9 +15,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/veriros demo
 
-# Hypothesis runs derandomized here (profile `ci`, tests/conftest.py); VERIROS_HYPOTHESIS_PROFILE=dev explores.
 test: $(STAMP)
-	VERIROS_HYPOTHESIS_PROFILE=$${VERIROS_HYPOTHESIS_PROFILE:-ci} $(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q
 
 # Fault and load runs against a real `veriros serve` (tests/soak, not part of `make test`). Bounded: the load
 # test runs VERIROS_SOAK_SECONDS (default 60), each fault run VERIROS_SOAK_KILLS SIGKILLs (default 3).

@@ -31,7 +31,9 @@ def _import_every_app_module() -> None:
 
 def test_every_veriros_error_subclass_has_an_http_status() -> None:
     _import_every_app_module()
-    subclasses = _all_subclasses(VerirosError)
+    # the server's own errors: other code in the process (the robot bridge, a test's local class) may subclass
+    # VerirosError too, but never reaches this error table
+    subclasses = {c for c in _all_subclasses(VerirosError) if c.__module__.split(".")[0] == "app"}
     assert KeyStoreError in subclasses and len(subclasses) >= 10     # the walk found them all, not none
     unmapped = sorted(c.__qualname__ for c in subclasses if not any(k in STATUS for k in c.__mro__))
     assert unmapped == []
