@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from app import jsonio
 from tests.e2e.conftest import Server
 
@@ -19,6 +21,7 @@ BATCHES = 15
 BATCH = 20
 
 
+@pytest.mark.slow
 def test_many_robots_two_processes_one_chain(tmp_path: Path) -> None:
     a = Server(tmp_path / "ca").start()
     b = Server(tmp_path / "ca").start("--no-worker")  # same data directory, same SQLite file

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from app import jsonio
 from app.policy import rules
@@ -61,6 +62,7 @@ def expected_transitions(cert: dict[str, Any], evidence: list[dict[str, Any]]) -
     return state.status, out
 
 
+@pytest.mark.slow
 def test_sigkill_during_ingestion(tmp_path: Path) -> None:
     srv = Server(tmp_path / "ca").start()
     fleet = srv.client(srv.token("fleet"))

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import subprocess
 
+import pytest
+
 from tests.e2e.conftest import VERIROS
 
 
+@pytest.mark.slow
 def test_demo_prints_table_1_and_succeeds() -> None:
     out = subprocess.run([VERIROS, "demo"], capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr

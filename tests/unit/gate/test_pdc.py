@@ -323,6 +323,7 @@ def job_sets(draw: st.DrawFn, max_jobs: int = 6) -> JobSet:
     return make(rows)
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(job_sets())
 def test_against_brute_force(js: JobSet) -> None:

@@ -287,6 +287,7 @@ def check_repair(js: JobSet, res: RepairResult, max_iterations: int = 5) -> None
         check_plan(js, res, max_iterations)
 
 
+@pytest.mark.slow
 def test_random_sets_hints_are_verified_minimal_complete_and_ordered() -> None:
     rng = random.Random(20240611)
     plans = cut = 0

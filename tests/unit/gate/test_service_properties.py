@@ -96,6 +96,7 @@ def check_decision(js: JobSet) -> str:
     return "unsat"
 
 
+@pytest.mark.slow
 def test_thousands_of_seeded_random_sets_agree() -> None:
     rng = random.Random(20261213)
     seen = {"sat": 0, "unsat": 0}
