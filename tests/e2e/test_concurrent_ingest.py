@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import json
 import random
+import sqlite3
 import threading
 import time
 from pathlib import Path
 from typing import Any
+
+import pytest
 
 from app import jsonio
 from tests.e2e.conftest import Server
@@ -18,6 +21,7 @@ BATCHES = 15
 BATCH = 20
 
 
+@pytest.mark.slow
 def test_many_robots_two_processes_one_chain(tmp_path: Path) -> None:
     a = Server(tmp_path / "ca").start()
     b = Server(tmp_path / "ca").start("--no-worker")  # same data directory, same SQLite file
@@ -145,8 +149,9 @@ def test_a_standalone_worker_serves_an_api_process_without_one(tmp_path: Path) -
 
         anyone = srv.client()
         head = send(1, 0)
-        time.sleep(0.3)
         assert anyone.get(f"/v1/certificates/{cert['id']}/status").json()["evaluated_through"] < head  # no worker
+        with sqlite3.connect(srv.data_dir / "veriros.db") as raw:   # ... and none ever took the lease
+            assert raw.execute("SELECT cursor, holder FROM policy_worker").fetchone() == (0, None)
         w1 = worker()
         assert evaluated(cert["id"], head, anyone)["status"] == "degraded"
         second = worker()  # waits: the first holds the lease

@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+import pytest
+
 from app.gate import witness
 from app.localserver import LocalServer
 
@@ -40,6 +42,7 @@ def wait_for(cond, timeout_s: float = 20.0) -> bool:  # type: ignore[no-untyped-
     return cond()
 
 
+@pytest.mark.slow
 def test_worker_processes_check_a_large_admission_and_die_with_the_server(tmp_path: Path) -> None:
     srv = LocalServer(tmp_path / "ca", env={"VERIROS_GATE_WORKERS": "2"}).start("--no-worker")
     try:

@@ -28,6 +28,7 @@ def pool() -> Iterator[None]:
     parallel.stop()
 
 
+@pytest.mark.slow
 def test_parts_are_checked_in_worker_processes(pool: None) -> None:
     js = big_set(parallel.POOL_MIN_JOBS + 2000)
     a = pdc.analyse(js)
@@ -78,6 +79,7 @@ def pool_processes() -> list[int]:
     return out
 
 
+@pytest.mark.slow
 def test_a_dead_worker_is_replaced_and_the_parts_still_checked(pool: None) -> None:
     js = big_set(parallel.POOL_MIN_JOBS + 2000)
     plan = witness.plan_of(js, pdc.analyse(js))
