@@ -20,6 +20,7 @@ from app.certs.keys import KeyStore
 from app.clock import SYSTEM, Clock
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
+from app.gate import parallel as gate_parallel
 from app.gate import smt
 from app.ledger.core import Ledger
 from app.metrics import Metrics
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
         keystore.ensure()
         app.state.keystore = keystore
         smt.warm_up()
+        gate_parallel.start(settings.gate_workers)  # Z3 worker processes, spawned in the background
         extras: list[Any] = []
         app.state.ledger = Ledger(app.state.engine, app.state.read_engine, clock=clock)
         extras.append(app.state.ledger)
@@ -125,7 +127,8 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
                                         settings, clock=clock)
         if run_worker:  # the policy worker (a lease keeps one active per database)
             app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
-                                            listeners=app.state.ledger.listeners).start()
+                                            listeners=app.state.ledger.listeners, clock=clock,
+                                            facts=app.state.ledger.cert_facts).start()
             extras.append(app.state.worker)
         try:
             yield

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 # ---- responses (documentation models; routes write JSON themselves so numbers stay exact) ----
 
@@ -26,6 +26,12 @@ class WindowOut(BaseModel):
     demand: float
     length: float
     deficit: float
+
+
+class ViolationOut(WindowOut):
+    jobs: list[str] = Field(description="the window's jobs in request order, at most 1 000 (SPEC §17)")
+    jobs_total: int = Field(description="how many jobs the window holds")
+    jobs_truncated: bool = Field(description="true when `jobs` lists only the first 1 000 of them")
 
 
 class HintOut(BaseModel):
@@ -55,7 +61,7 @@ class AdmittedResponse(BaseModel):
 class RejectedResponse(BaseModel):
     decision: Literal["rejected"]
     unsat_core: WindowOut
-    violations: list[WindowOut]
+    violations: list[ViolationOut]
     repair_hints: list[HintOut]
     plan: list[HintOut] | None = None
     plan_reason: str | None = None

@@ -135,6 +135,15 @@ def window_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
             "demand": js.dec(w.demand), "length": js.dec(w.t2 - w.t1), "deficit": js.dec(w.demand - (w.t2 - w.t1))}
 
 
+def violation_json(js: JobSet, w: pdc.Window) -> dict[str, Any]:
+    """A violated window on the wire: at most pdc.MAX_LISTED_JOBS ids, with the total (SPEC §17)."""
+    listed, total, truncated = w.listed_jobs()
+    ids = js.ids
+    return {"jobs": [ids[i] for i in listed], "jobs_total": total, "jobs_truncated": truncated,
+            "t1": js.dec(w.t1), "t2": js.dec(w.t2), "demand": js.dec(w.demand), "length": js.dec(w.t2 - w.t1),
+            "deficit": js.dec(w.demand - (w.t2 - w.t1))}
+
+
 def hint_json(h: Hint) -> dict[str, Any]:
     out: dict[str, Any] = {"kind": h.kind}
     if h.job_id is not None:
@@ -176,7 +185,7 @@ def rejection_json(d: Rejected) -> dict[str, Any]:
     body: dict[str, Any] = {
         "decision": "rejected",
         "unsat_core": window_json(js, d.core),
-        "violations": [window_json(js, w) for w in d.analysis.violations],
+        "violations": [violation_json(js, w) for w in d.analysis.violations],
         "repair_hints": [hint_json(h) for h in d.repairs.hints],
         "plan": None if d.repairs.plan is None else [hint_json(h) for h in d.repairs.plan],
         "plan_reason": d.repairs.plan_reason,
@@ -208,11 +217,20 @@ def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca
         "provenance": {"tool": "veriros", "version": app_pkg.__version__, "solver": decision.smt.solver,
                        "encoding": decision.smt.encoding, "smt_sha256": decision.smt.sha256,
                        "cert_quality": decision.cert_quality, "wcet_method": req.wcet_method,
-                       "check_ms": round(Decimal(decision.check_ms), 3)},
+                       "check_ms": round(Decimal(decision.check_ms), 3),
+                       **smt_provenance(decision)},
     }
     if supersedes is not None:
         payload["supersedes"] = supersedes
     return payload
+
+
+def smt_provenance(decision: Admitted) -> dict[str, Any]:
+    """The witness parts Z3 checked (byte ranges and hashes in the stored script), and why not `exact`."""
+    out: dict[str, Any] = {"smt_parts": [dict(part) for part in decision.smt.parts]}
+    if decision.cert_quality != "exact":
+        out["best_effort_reason"] = decision.smt.reason
+    return out
 
 
 def certificate_document(row: Certificate, status: str | None = None) -> dict[str, Any]:
