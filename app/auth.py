@@ -36,7 +36,8 @@ def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
 
-def create_token(session: Session, role: str, robot_id: str | None = None, label: str | None = None) -> tuple[str, ApiToken]:
+def create_token(session: Session, role: str, robot_id: str | None = None, label: str | None = None,
+                 expires_at: datetime | None = None) -> tuple[str, ApiToken]:
     """Create a token; the returned string is the only time the secret exists outside the client."""
     if role not in ROLES:
         raise InvalidInput(f"role must be one of {', '.join(ROLES)}", field="role")
@@ -47,7 +48,7 @@ def create_token(session: Session, role: str, robot_id: str | None = None, label
     token_id = "tk_" + secrets.token_hex(8)
     secret = secrets.token_urlsafe(32)
     row = ApiToken(id=token_id, secret_sha256=_digest(secret), role=role, robot_id=robot_id, label=label,
-                   created_at=utcnow())
+                   created_at=utcnow(), expires_at=expires_at)
     session.add(row)
     session.commit()
     session.refresh(row)
@@ -67,7 +68,14 @@ def authenticate(session: Session, token: str | None) -> Principal:
     ok = hmac.compare_digest(stored, _digest(secret))
     if row is None or not ok or row.revoked_at is not None:
         raise Unauthenticated("unknown or revoked token")
+    if row.expires_at is not None and _as_utc(row.expires_at) <= utcnow():
+        raise Unauthenticated("token expired")
     return Principal(token_id=row.id, role=row.role, robot_id=row.robot_id)
+
+
+def _as_utc(t: datetime) -> datetime:
+    # SQLite hands datetimes back naive; they were written in UTC.
+    return t if t.tzinfo is not None else t.replace(tzinfo=timezone.utc)
 
 
 def require(principal: Principal, *roles: str) -> None:

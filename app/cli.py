@@ -1,9 +1,9 @@
-"""The `veriros` command: serve, worker, admit, verify, ledger, keys, token, demo (SPEC §9).
+"""The `veriros` command: serve, worker, admit, verify, ledger, keys, token, demo, and the operator commands.
 
 Every subcommand takes --data-dir DIR (default: $VERIROS_DATA_DIR, else ./veriros-data). Client commands
-talk HTTP to --server URL (default http://127.0.0.1:8080) with --token or $VERIROS_TOKEN.
-Exit codes: 0 success (admit: admitted; verify: valid), 1 error or failed verification, 2 usage,
-3 `admit` answered "rejected".
+talk HTTP to --server URL (default http://127.0.0.1:8080) with --token-file FILE, $VERIROS_TOKEN_FILE,
+--token or $VERIROS_TOKEN; each takes --json and --out (app/commands/common.py). Exit codes: see
+`EXIT_CODES_HELP` (also printed by `veriros --help`).
 """
 
 from __future__ import annotations
@@ -16,27 +16,29 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app import jsonio
+import app as app_pkg
+from app.commands import client, setup
+from app.commands.common import (
+    DEFAULT_SERVER,
+    EXIT_CODES_HELP,
+    EXIT_VERIFY_FAILED,
+    CommandError,
+    client_args,
+)
 
-DEFAULT_SERVER = "http://127.0.0.1:8080"
 Handler = Callable[[argparse.Namespace], int]
+__all__ = ["DEFAULT_SERVER", "build_parser", "main"]
 
 
 def _settings(args: argparse.Namespace) -> Any:
-    from app.config import Settings
+    from app.config import load_settings
 
-    return Settings(data_dir=Path(args.data_dir)) if args.data_dir else Settings()
+    return load_settings(data_dir=Path(args.data_dir)) if getattr(args, "data_dir", None) else load_settings()
 
 
 def _data_dir_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", default=os.environ.get("VERIROS_DATA_DIR"),
                    help="data directory (default: $VERIROS_DATA_DIR, else ./veriros-data)")
-
-
-def _client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--server", default=os.environ.get("VERIROS_SERVER", DEFAULT_SERVER),
-                   help=f"CA base URL (default: $VERIROS_SERVER, else {DEFAULT_SERVER})")
-    p.add_argument("--token", default=os.environ.get("VERIROS_TOKEN"), help="bearer token (or $VERIROS_TOKEN)")
 
 
 def _err(msg: str) -> int:
@@ -75,9 +77,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from app.main import create_app
 
     settings = _settings(args)
+    if bool(args.tls_cert) != bool(args.tls_key):
+        return _err("--tls-cert and --tls-key go together")
+    for flag, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key)):
+        if path and not Path(path).is_file():
+            return _err(f"{flag} {path}: no such file")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings, run_worker=not args.no_worker)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    # uvicorn's own access log is off: the app writes one JSON line per request (app/accesslog.py) instead.
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,
+                ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
     return 0
 
 
@@ -86,17 +95,26 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_token_create(args: argparse.Namespace) -> int:
     from sqlmodel import Session
 
-    from app.auth import create_token
+    from app import tokens
     from app.errors import VerirosError
 
-    engine = _open_db(args)
+    engine = _open_db(args, create=False)
     try:
         with Session(engine) as s:
-            token, row = create_token(s, args.role, args.robot_id, args.label)
+            token, row = tokens.create(s, _settings(args).data_dir, args.role, args.robot_id, args.label,
+                                       args.expires_in, by="cli")
     except VerirosError as exc:
         return _err(exc.message)
-    print(f"created token {row.id} (role {row.role}{', robot ' + row.robot_id if row.robot_id else ''});"
+    expiry = f", expires {tokens.token_json(row)['expires_at']}" if row.expires_at else ""
+    print(f"created token {row.id} (role {row.role}{', robot ' + row.robot_id if row.robot_id else ''}{expiry});"
           " it is shown once:", file=sys.stderr)
+    if args.out:
+        # Written 0600 before the secret goes in: a token file others can read is refused by the clients.
+        fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(token + "\n")
+        print(f"wrote {args.out} (mode 600); use it with --token-file {args.out}", file=sys.stderr)
+        return 0
     print(token)
     return 0
 
@@ -104,24 +122,30 @@ def cmd_token_create(args: argparse.Namespace) -> int:
 def cmd_token_list(args: argparse.Namespace) -> int:
     from sqlmodel import Session
 
-    from app.auth import list_tokens
+    from app import tokens
 
     with Session(_open_db(args, create=False)) as s:
-        for t in list_tokens(s):
-            state = f"revoked {t.revoked_at:%Y-%m-%dT%H:%M:%SZ}" if t.revoked_at else "active"
-            print(f"{t.id}\t{t.role}\t{t.robot_id or '-'}\t{t.created_at:%Y-%m-%dT%H:%M:%SZ}\t{state}\t{t.label or ''}")
+        rows = tokens.listing(s)
+    if args.json:
+        print(json.dumps({"tokens": rows}))
+        return 0
+    print("ID\tROLE\tROBOT\tCREATED\tEXPIRES\tSTATE\tLABEL")
+    for t in rows:
+        state = f"revoked {t['revoked_at']}" if t["revoked_at"] else t["state"]
+        print(f"{t['id']}\t{t['role']}\t{t['robot_id'] or '-'}\t{t['created_at']}\t{t['expires_at'] or 'never'}"
+              f"\t{state}\t{t['label'] or ''}")
     return 0
 
 
 def cmd_token_revoke(args: argparse.Namespace) -> int:
     from sqlmodel import Session
 
-    from app.auth import revoke_token
+    from app import tokens
     from app.errors import VerirosError
 
     try:
         with Session(_open_db(args, create=False)) as s:
-            row = revoke_token(s, args.token_id)
+            row = tokens.revoke(s, _settings(args).data_dir, args.token_id, by="cli")
     except VerirosError as exc:
         return _err(exc.message)
     print(f"revoked {row.id}")
@@ -131,120 +155,11 @@ def cmd_token_revoke(args: argparse.Namespace) -> int:
 def cmd_keys_rotate(args: argparse.Namespace) -> int:
     from app.certs.keys import KeyStore
 
+    _open_db(args, create=False).dispose()  # a mistyped --data-dir must not become a new CA with fresh keys
     ks = KeyStore(_settings(args).data_dir)
     ks.ensure()
     kid = ks.rotate()
     print(f"new signing key {kid}; the JWKS keeps {len(ks.jwks()['keys'])} public keys")
-    return 0
-
-
-# ---------------------------------------------------------------- client commands
-
-def _http(args: argparse.Namespace) -> Any:
-    import httpx
-
-    headers = {"Authorization": f"Bearer {args.token}"} if args.token else {}
-    return httpx.Client(base_url=args.server, headers=headers, timeout=120, trust_env=False)
-
-
-def _error_text(resp: Any) -> str:
-    try:
-        e = resp.json()["error"]
-        return f"HTTP {resp.status_code} {e['code']}: {e['message']}"
-    except (ValueError, KeyError, TypeError):
-        return f"HTTP {resp.status_code}: {resp.text[:300]}"
-
-
-def cmd_admit(args: argparse.Namespace) -> int:
-    import httpx
-
-    from app.errors import VerirosError
-
-    try:
-        raw = Path(args.mission).read_bytes()
-        jsonio.loads(raw)
-    except OSError as exc:
-        return _err(f"cannot read {args.mission}: {exc.strerror}")
-    except VerirosError as exc:
-        hint = " (a waypoint list? `veriros extract` turns it into an admission request)" \
-            if args.mission.endswith((".yaml", ".yml")) else ""
-        return _err(f"{args.mission}: {exc.message}{hint}")
-    try:
-        with _http(args) as c:
-            resp = c.post("/v1/admissions", content=raw, headers={"Content-Type": "application/json"})
-    except httpx.HTTPError as exc:
-        return _err(f"cannot reach {args.server}: {exc}")
-    if resp.status_code not in (200, 201):
-        return _err(_error_text(resp))
-    body = jsonio.loads(resp.content)
-    if args.json:
-        print(jsonio.dumps(body))
-        return 0 if body["decision"] == "admitted" else 3
-    if body["decision"] == "admitted":
-        cert = body["certificate"]
-        sched = cert["payload"]["properties"]["schedulability"]
-        prov = cert["payload"]["provenance"]
-        print(f"admitted: certificate {cert['id']}")
-        print(f"  min_slack {sched['min_slack']}  cert_quality {prov['cert_quality']}  encoding {prov['encoding']}")
-        for j in sched["jobs"]:
-            print(f"  {j['id']}: finish {j['finish']} slack {j['slack']} wcet_margin {j['wcet_margin']}")
-        if args.out:
-            Path(args.out).write_text(cert["jws"] + "\n")
-            print(f"  JWS written to {args.out}")
-        return 0
-    core = body["unsat_core"]
-    print(f"rejected: UNSAT core {', '.join(core['jobs'])}")
-    print(f"  window [{core['t1']}, {core['t2']}]: demand {core['demand']} in {core['length']}, "
-          f"deficit {core['deficit']}")
-    print(f"  {len(body['violations'])} violated window(s); repair hints (each re-checked feasible):")
-    for h in body["repair_hints"]:
-        target = h.get("job_id") or ",".join(h.get("jobs") or []) or "all jobs"
-        extra = f" factor {h['factor']}" if h.get("factor") is not None else ""
-        tag = " [paper heuristic]" if h.get("heuristic") == "paper" else ""
-        print(f"    {h['kind']} {target}: delta {h['delta']}{extra} -> min_slack {h['resulting_min_slack']}{tag}")
-    if body.get("plan"):
-        print("  plan: " + " then ".join(f"{h['kind']} {h.get('job_id', '')} +{h['delta']}" for h in body["plan"]))
-    return 3
-
-
-def cmd_verify(args: argparse.Namespace) -> int:
-    import httpx
-
-    from app.certs.verify import verify_any
-    from app.errors import VerificationFailed
-
-    try:
-        text = Path(args.file).read_text().strip()
-    except OSError as exc:
-        return _err(f"cannot read {args.file}: {exc.strerror}")
-    token: str | None = text
-    if text.startswith("{"):
-        try:  # accept a whole JSON answer (certificate, status, revocation list) as well as a bare JWS
-            doc = json.loads(text)
-            token = doc.get("jws") or doc.get("certificate", {}).get("jws")
-        except (ValueError, AttributeError):
-            token = None
-    if not isinstance(token, str) or not token:
-        return _err(f"{args.file} is JSON but holds no 'jws' (a certificate, status or revocation answer)")
-    try:
-        if args.jwks:
-            jwks = json.loads(Path(args.jwks).read_text())
-        else:
-            with _http(args) as c:
-                resp = c.get("/.well-known/jwks.json")
-            if resp.status_code != 200:
-                return _err(f"cannot fetch the JWKS: {_error_text(resp)}")
-            jwks = resp.json()
-    except (OSError, ValueError) as exc:
-        return _err(f"cannot read the JWKS: {exc}")
-    except httpx.HTTPError as exc:
-        return _err(f"cannot reach {args.server}: {exc}")
-    try:
-        summary = verify_any(token, jwks)
-    except VerificationFailed as exc:
-        print(f"INVALID: {exc.message}")
-        return 1
-    print("VALID: " + jsonio.dumps(summary))
     return 0
 
 
@@ -274,7 +189,11 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_ledger_verify(args: argparse.Namespace) -> int:
-    """Recompute the hash chain; print {"ok", "entries", "first_bad_seq"}; exit 1 naming the first bad seq."""
+    """Recompute the hash chain; print {"ok", "entries", "first_bad_seq"}; exit 4 naming the first bad seq.
+
+    With --server it asks that server to check its own chain instead (`GET /v1/ledger/verify`)."""
+    if args.server:
+        return client.cmd_ledger_verify_remote(args)
     from app.db import make_engine
     from app.ledger import repository
 
@@ -285,7 +204,7 @@ def cmd_ledger_verify(args: argparse.Namespace) -> int:
     print(json.dumps(result.to_dict()))
     if not result.ok:
         print(f"veriros: ledger chain broken at seq {result.first_bad_seq}", file=sys.stderr)
-        return 1
+        return EXIT_VERIFY_FAILED
     return 0
 
 
@@ -300,7 +219,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="veriros", description="VeriROS CA: admission certificates for ROS 2 missions")
+    ap = argparse.ArgumentParser(prog="veriros", description="VeriROS CA: admission certificates for ROS 2 missions",
+                                 epilog=EXIT_CODES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--version", action="version", version=f"veriros {app_pkg.__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("serve", help="run the HTTP service (applies migrations, creates the key on first start)")
@@ -309,22 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--tls-cert", help="PEM certificate (chain) to serve HTTPS directly")
+    p.add_argument("--tls-key", help="PEM private key for --tls-cert")
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("admit", help="submit a mission (admission request JSON) to the CA")
-    p.add_argument("mission", help="admission request JSON file")
-    _client_args(p)
-    _data_dir_arg(p)
-    p.add_argument("--json", action="store_true", help="print the raw JSON answer")
-    p.add_argument("--out", help="write the certificate's compact JWS to this file")
-    p.set_defaults(func=cmd_admit)
-
-    p = sub.add_parser("verify", help="check a certificate, signed status or revocation list offline")
-    p.add_argument("file", help="file holding the compact JWS (or a JSON answer with a 'jws' field)")
-    p.add_argument("--jwks", help="JWKS file (else fetched from --server)")
-    _client_args(p)
-    _data_dir_arg(p)
-    p.set_defaults(func=cmd_verify)
+    client.register(sub)  # admit, verify, cert, repair, revocations
+    setup.register(sub)  # init, backup, restore
 
     keys = sub.add_parser("keys", help="signing keys").add_subparsers(dest="keys_cmd", required=True, metavar="ACTION")
     p = keys.add_parser("rotate", help="add a new signing key; old public keys stay in the JWKS")
@@ -336,13 +247,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--role", required=True, choices=["admin", "fleet", "auditor", "robot"])
     p.add_argument("--robot-id", help="the robot a robot token is bound to")
     p.add_argument("--label", help="a note for `token list`")
+    p.add_argument("--expires-in", metavar="DURATION", help="lifetime like 90s, 15m, 12h, 30d, 2w (default: never)")
+    p.add_argument("--out", help="write the token to this file (mode 600) instead of stdout, for --token-file")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_token_create)
     p = tok.add_parser("list", help="list tokens (ids and roles; secrets are never stored)")
+    p.add_argument("--json", action="store_true", help="print {\"tokens\": [...]} as JSON")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_token_list)
-    p = tok.add_parser("revoke", help="revoke a token by id; refused at once")
-    p.add_argument("token_id")
+    p = tok.add_parser("revoke", help="revoke a token by id or whole token; refused at once")
+    p.add_argument("token_id", metavar="ID_OR_TOKEN", help="tk_... id, or the whole token (never printed back)")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_token_revoke)
 
@@ -351,9 +265,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_worker)
     led = sub.add_parser("ledger", help="the evidence ledger").add_subparsers(dest="ledger_cmd", required=True,
                                                                             metavar="ACTION")
-    p = led.add_parser("verify", help="recompute the hash chain; non-zero exit names the first bad seq")
+    p = led.add_parser("verify", help="recompute the hash chain (local --data-dir, or --server URL); exit 4 if broken")
     _data_dir_arg(p)
+    client_args(p)
     p.set_defaults(func=cmd_ledger_verify)
+    client.register_ledger(led)  # remote ledger head / entries
 
     p = sub.add_parser("extract", help="derive an admission request from a Nav2 waypoint list and robot limits")
     from app import extract as _extract  # issue 4; the module imports yaml/rosbags only when it runs
@@ -373,10 +289,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler: Handler = args.func
+    from app.config import SettingsError
+
     try:
         return handler(args)
     except NoDatabase as exc:
         return _err(str(exc))
+    except SettingsError as exc:
+        return _err(str(exc))
+    except CommandError as exc:
+        return client.exit_for_error(exc)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

@@ -17,6 +17,7 @@ class ApiToken(SQLModel, table=True):
     label: str | None = None
     created_at: datetime
     revoked_at: datetime | None = None
+    expires_at: datetime | None = None                # None: never expires
 
 
 class Certificate(SQLModel, table=True):

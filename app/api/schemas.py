@@ -104,6 +104,16 @@ class AdmissionRequest(Strict):
 class RepairRequest(Strict):
     jobs: list[JobIn] = Field(min_length=1)
     max_hints: int | None = Field(default=None, ge=1, le=1000)
+    # An admission request is accepted as is, so a rejected mission file can be sent unchanged; repairs
+    # look only at the jobs. Other names are still refused (a typo must not pass silently).
+    mission_id: Any = Field(default=None, description="admission field; ignored")
+    robot_id: Any = Field(default=None, description="admission field; ignored")
+    properties: Any = Field(default=None, description="admission field; ignored")
+    bindings: Any = Field(default=None, description="admission field; ignored")
+    pta: Any = Field(default=None, description="admission field; ignored")
+    wcet_method: Any = Field(default=None, description="admission field; ignored")
+    policy: Any = Field(default=None, description="admission field; ignored")
+    validity_s: Any = Field(default=None, description="admission field; ignored")
 
 
 class RecertifyRequest(Strict):

@@ -129,7 +129,7 @@ def test_an_edited_ledger_row_is_found_by_ledger_verify(ca: Any, tmp_path: Path)
     dst.commit()
     dst.close()
     out = ca["srv"].cli("ledger", "verify", "--data-dir", str(data))
-    assert out.returncode == 1, out.stdout + out.stderr
+    assert out.returncode == 4, out.stdout + out.stderr
     assert json.loads(out.stdout.strip().splitlines()[-1]) == {"ok": False, "entries": out_entries(out),
                                                                "first_bad_seq": seq}
     assert f"seq {seq}" in out.stderr
