@@ -3,18 +3,29 @@
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import app as app_pkg
+from app import docs_ui
+from app.accesslog import AccessLog
 from app.api import errors as api_errors
 from app.api.errors import error_response
-from app.api.routes import admissions, certificates, evidence, ledger, public, status  # ledger hook (issue 3)
+from app.api.routes import (  # ledger hook (issue 3)
+    admissions,
+    certificates,
+    evidence,
+    health,
+    ledger,
+    public,
+    status,
+    tokens,
+)
+from app.api.strict_query import reject_unknown_query
 from app.certs.keys import KeyStore
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
@@ -70,35 +81,6 @@ class _TooLarge(Exception):
     pass
 
 
-class RequestMetrics:
-    """Count and time requests by route template (not raw path, so ids do not explode the label set)."""
-
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
-        self.app = app
-        self.metrics = metrics
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        started = time.perf_counter()
-        status = 500
-
-        async def capture(msg: Message) -> None:
-            nonlocal status
-            if msg["type"] == "http.response.start":
-                status = msg["status"]
-            await send(msg)
-
-        try:
-            await self.app(scope, receive, capture)
-        finally:
-            route = scope.get("route")
-            name = getattr(route, "path", "unmatched")
-            self.metrics.requests.labels(scope["method"], name, str(status)).inc()
-            self.metrics.latency.labels(scope["method"], name).observe(time.perf_counter() - started)
-
-
 def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
@@ -109,6 +91,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
         upgrade(settings.database_url)
         app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE")
         app.state.read_engine = make_engine(settings.database_url, begin="DEFERRED")
+        metrics.attach_database(app.state.read_engine)
         keystore = KeyStore(settings.data_dir)
         keystore.ensure()
         app.state.keystore = keystore
@@ -133,14 +116,16 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
             app.state.read_engine.dispose()
 
     app = FastAPI(title="VeriROS CA", version=app_pkg.__version__, lifespan=lifespan,
+                  docs_url=None, redoc_url=None, dependencies=[Depends(reject_unknown_query)],
                   description="Admission certificates for ROS 2 waypoint missions: exact EDF/PDC feasibility "
                               "confirmed by Z3, signed certificates, evidence ledger and revocation.")
     app.state.settings = settings
     app.state.metrics = metrics
     api_errors.install(app)
     for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
-              ledger.router):
+              ledger.router, tokens.router, health.router):
         app.include_router(r)
-    app.add_middleware(RequestMetrics, metrics=metrics)
+    docs_ui.install(app)
+    app.add_middleware(AccessLog, metrics=metrics, fastapi_app=app, enabled=settings.access_log)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app

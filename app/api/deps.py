@@ -100,7 +100,9 @@ def bearer(request: Request) -> str | None:
 
 
 def get_principal(request: Request, session: Annotated[Session, Depends(get_read_session)]) -> Principal:
-    return authenticate(session, bearer(request))
+    principal = authenticate(session, bearer(request))
+    request.state.principal = principal  # the access log names the caller's token id
+    return principal
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
