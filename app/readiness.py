@@ -39,16 +39,22 @@ def database_writable(state: Any) -> Check:
     engine: Engine = state.engine
     detail: dict[str, Any] = {}
     try:
-        with engine.connect() as conn:
-            is_sqlite = engine.dialect.name == "sqlite"
-            if is_sqlite:
-                conn.exec_driver_sql("PRAGMA busy_timeout=2000")
+        if engine.dialect.name == "sqlite":
+            raw = engine.raw_connection()  # the pool's connection, in autocommit: we issue BEGIN ourselves
             try:
-                with conn.begin():  # BEGIN IMMEDIATE on the write engine: we could write now
-                    conn.exec_driver_sql("SELECT 1")
+                cur = raw.cursor()
+                cur.execute("PRAGMA busy_timeout=2000")
+                try:
+                    cur.execute("BEGIN IMMEDIATE")  # takes the write lock: we could write now
+                    cur.execute("ROLLBACK")
+                finally:
+                    cur.execute("PRAGMA busy_timeout=30000")
+                    cur.close()
             finally:
-                if is_sqlite:
-                    conn.exec_driver_sql("PRAGMA busy_timeout=30000")
+                raw.close()
+        else:
+            with engine.begin() as conn:
+                conn.exec_driver_sql("SELECT 1")
     except Exception as exc:  # noqa: BLE001 - any failure to take the lock is "not writable", with its reason
         return Check("database_writable", False, {"error": type(exc).__name__ + ": " + str(exc).splitlines()[0]})
     settings = state.settings
