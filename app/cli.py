@@ -83,6 +83,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if path and not Path(path).is_file():
             return _err(f"{flag} {path}: no such file")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    access = logging.getLogger("veriros.access")  # bare JSON lines, so a log shipper parses them as they are
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    access.addHandler(handler)
+    access.propagate = False
     app = create_app(settings, run_worker=not args.no_worker)
     # uvicorn's own access log is off: the app writes one JSON line per request (app/accesslog.py) instead.
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,

@@ -1,42 +1,64 @@
-"""Unknown query parameters are 422, not ignored (SPEC §14): `?robot=amr-07` must not list every certificate."""
+"""Unknown query parameters are 422, not ignored (SPEC §14): `?robot=amr-07` must not list every certificate.
+
+An app-wide dependency, so it runs before the route's own ones; on a route that needs a token the caller
+is authenticated first, so a missing or unknown token is still 401 (SPEC §8) and the access log names the
+caller of a 422.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from fastapi import Request
+from sqlmodel import Session
 
 from app.errors import InvalidInput
 
-_known_cache: dict[int, frozenset[str]] = {}
+
+@dataclass(frozen=True)
+class _RouteQuery:
+    names: frozenset[str]
+    needs_token: bool
 
 
-def _known(route: object) -> frozenset[str]:
+_cache: dict[int, _RouteQuery] = {}
+
+
+def _route_query(route: object) -> _RouteQuery:
+    from app.api.deps import get_principal
+
     key = id(route)
-    names = _known_cache.get(key)
-    if names is None:
+    found = _cache.get(key)
+    if found is None:
+        names: set[str] = set()
+        needs_token = False
         dependant = getattr(route, "dependant", None)
-        if dependant is None:
-            names = frozenset()
-        else:
-            found: set[str] = set()
-            stack = [dependant]
-            while stack:  # the route's own parameters and those of every dependency it uses
-                d = stack.pop()
-                found.update(p.alias for p in d.query_params)
-                stack.extend(d.dependencies)
-            names = frozenset(found)
-        _known_cache[key] = names
-    return names
+        stack = [dependant] if dependant is not None else []
+        while stack:  # the route's own parameters and those of every dependency it uses
+            d = stack.pop()
+            names.update(p.alias for p in d.query_params)
+            needs_token = needs_token or d.call is get_principal
+            stack.extend(d.dependencies)
+        found = _cache[key] = _RouteQuery(frozenset(names), needs_token)
+    return found
 
 
 def reject_unknown_query(request: Request) -> None:
-    """An app-wide dependency: refuse any query parameter the matched route does not declare."""
+    """Refuse any query parameter the matched route does not declare (after authenticating, where needed)."""
     if not request.query_params:
         return
     route = request.scope.get("route")
     if route is None:
         return
-    known = _known(route)
-    unknown = sorted(set(request.query_params) - known)
-    if unknown:
-        allowed = ", ".join(sorted(known)) or "none"
-        raise InvalidInput(f"unknown query parameter {unknown[0]!r} (allowed: {allowed})", field=unknown[0])
+    rq = _route_query(route)
+    unknown = sorted(set(request.query_params) - rq.names)
+    if not unknown:
+        return
+    if rq.needs_token:
+        from app.api.deps import bearer
+        from app.auth import authenticate
+
+        with Session(request.app.state.read_engine) as s:
+            request.state.principal = authenticate(s, bearer(request))
+    allowed = ", ".join(sorted(rq.names)) or "none"
+    raise InvalidInput(f"unknown query parameter {unknown[0]!r} (allowed: {allowed})", field=unknown[0])
