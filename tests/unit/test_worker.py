@@ -10,14 +10,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlmodel import Session
 
-from app import admission, jsonio
-from app.api.schemas import AdmissionRequest
+from app import jsonio
+from app.certificates.schemas import AdmissionRequest
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
+from app.config import Settings
 from app.db import make_engine, upgrade
-from app.gate.service import GateOptions
-from app.ledger import repository, service
+from app.errors import InvalidInput
+from app.ledger import repository
+from app.ledger.core import Ledger
+from app.ledger.status import read_status
 from app.policy.worker import PolicyWorker
 
 D = Decimal
@@ -33,29 +36,30 @@ class Env:
         self.read = make_engine(self.url, begin="DEFERRED")
         self.keystore = KeyStore(path)
         self.keystore.ensure()
+        self.ledger = Ledger(self.engine, self.read)
+        self.lifecycle = Lifecycle(self.engine, self.read, self.keystore, self.ledger,
+                                   Settings(data_dir=path, ca_name="test", max_jobs=10))
 
     def admit(self, robot: str, **extra: Any) -> dict[str, Any]:
         req = {"robot_id": robot, "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], **extra}
-        with Session(self.engine) as s:
-            ans = admission.admit(s, self.keystore, AdmissionRequest.model_validate(req), max_jobs=10,
-                                  opts=GateOptions(), ca_name="test")
-        assert ans.status_code == 201
-        cert: dict[str, Any] = jsonio.loads(jsonio.dumps(ans.body))["certificate"]
+        out = self.lifecycle.admit(AdmissionRequest.model_validate(req))
+        assert out.decision == "admitted"
+        cert: dict[str, Any] = jsonio.loads(jsonio.dumps(out.document))["certificate"]
         return cert
 
     def post(self, cert: dict[str, Any], tuples: list[dict[str, Any]]) -> Any:
         pta = cert["payload"]["pta"]["hash"]
         cfg = cert["payload"]["bindings"]["config_sha256"]
         full = [{"pta_hash": pta, "config_sha256": cfg, **t} for t in tuples]
-        return service.post_evidence(self.engine, self.read, cert["id"], "robot", cert["payload"]["sub"],
-                                     jsonio.loads(jsonio.dumps({"tuples": full})))
+        return self.ledger.post_evidence(cert["id"], "robot", cert["payload"]["sub"],
+                                         jsonio.loads(jsonio.dumps({"tuples": full})))
 
     def status(self, cert: dict[str, Any]) -> Any:
         with self.read.connect() as conn:
-            return service.read_status(conn, cert["id"])
+            return read_status(conn, cert["id"])
 
     def worker(self, **kw: Any) -> PolicyWorker:
-        return PolicyWorker(self.engine, self.read, **kw)
+        return PolicyWorker(self.engine, self.read, listeners=self.ledger.listeners, **kw)
 
     def snapshot(self) -> tuple[list[Any], list[Any], int]:
         """Everything the worker produced: status rows, its ledger entries (without timestamps), the cursor."""
@@ -227,8 +231,7 @@ def test_a_manual_revocation_during_a_pass_wins(env: Env, monkeypatch: pytest.Mo
         out = real(conn, ids)
         if not fired["done"]:
             fired["done"] = True
-            with Session(env.engine) as s:
-                assert service.revoke_certificate(s, cert["id"])
+            assert env.lifecycle.revoke(cert["id"])
         return out
 
     monkeypatch.setattr(repository, "load_statuses", load_then_revoke)
@@ -271,10 +274,8 @@ def test_a_silent_robot_turns_stale_while_others_keep_the_worker_busy(env: Env) 
 
 def test_revoked_certificate_keeps_storing_evidence(env: Env) -> None:
     cert = env.admit("r1")
-    with Session(env.engine) as s:
-        assert service.revoke_certificate(s, cert["id"])
-    with Session(env.engine) as s:
-        assert not service.revoke_certificate(s, cert["id"])  # already revoked: keeps its reason
+    assert env.lifecycle.revoke(cert["id"])
+    assert not env.lifecycle.revoke(cert["id"])  # already revoked: keeps its reason
     res = env.post(cert, [timing(1, "0"), timing(2, "0"), timing(3, "0")])
     assert res.accepted == 3
     env.worker().drain()
@@ -314,3 +315,22 @@ def test_worker_processes_big_batches_without_losing_order(env: Env) -> None:
     states = {r[0]: json.loads(r[6]) for r in rows}
     for c in certs:
         assert states[c["id"]]["observations"] == 1000
+
+
+def test_a_time_beyond_40_decimal_places_is_refused_not_rounded_into_a_revocation(env: Env) -> None:
+    # Regression: evidence once had its own number parser without SPEC §1's 40-place bound, so t = 1e-500 was
+    # stored, the span t - t_first was rounded to 5, and delta_rev_s = 5 revoked before k failures.
+    cert = env.admit("r1", policy={"k": 5, "delta_rev_s": 5})
+    with pytest.raises(InvalidInput) as info:
+        env.post(cert, [timing(1, "-1", t="1e-500"), timing(2, "-1", t="5")])
+    assert info.value.field == "tuples[0].t" and "40 decimal places" in info.value.message
+    with env.read.connect() as conn:                   # nothing stored
+        assert conn.exec_driver_sql("SELECT COUNT(*) FROM ledger_entries WHERE kind = 'evidence'").scalar() == 0
+    # At the bound the span is computed exactly: 5 - 1e-40 < delta_rev_s, and 2 < k failures: not revoked.
+    env.post(cert, [timing(1, "-1", t="1e-40"), timing(2, "-1", t="5")])
+    w = env.worker()
+    w.drain()
+    assert env.status(cert).status == "degraded"
+    env.post(cert, [timing(3, "-1", t="5.0000000001")])   # now the failing run spans more than 5 s
+    w.drain()
+    assert env.status(cert).status == "revoked"

@@ -13,8 +13,8 @@ from app import tokens
 from app.api.deps import DecimalRoute, PrincipalDep, SessionDep, SettingsDep
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, NOT_FOUND
-from app.api.schemas import Strict
 from app.auth import require
+from app.certificates.schemas import Strict
 from app.errors import InvalidInput
 
 router = APIRouter(route_class=DecimalRoute, tags=["tokens"])
