@@ -23,6 +23,10 @@ class Principal:
     role: str
     robot_id: str | None = None
 
+    def actor(self) -> dict[str, str | None]:
+        """Who did it, for the ledger entries a request causes (SPEC §14)."""
+        return {"token_id": self.token_id, "role": self.role, "robot_id": self.robot_id}
+
     def has(self, *roles: str) -> bool:
         """admin may do everything fleet and auditor may (SPEC §8); robot rights are checked per certificate."""
         return self.role in roles or (self.role == "admin" and bool({"fleet", "auditor", "admin"} & set(roles)))

@@ -126,7 +126,8 @@ class RecertifyRequest(Strict):
     mission_id: str | None = None
     properties: PropertiesIn | None = None
     bindings: BindingsIn | None = None
-    pta: dict[str, Any] | None = None
+    pta: dict[str, Any] | Literal["derived"] | None = Field(
+        default=None, description='a PTA document, or "derived"; required when the old PTA was supplied')
     wcet_method: Literal["measured", "static", "hybrid"] | None = None
     policy: PolicyIn | None = None
     validity_s: int | None = Field(default=None, ge=1, le=MAX_VALIDITY_S)

@@ -12,6 +12,7 @@ import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import timedelta, timezone
+from decimal import Decimal
 from typing import Any
 
 from pydantic import ValidationError
@@ -23,12 +24,12 @@ from app import jsonio
 from app.certificates import payload as docs
 from app.certificates import repository as repo
 from app.certificates.schemas import AdmissionRequest
-from app.certs import jws
+from app.certs import canonical, jws
 from app.certs.jws import SigningKeySource
 from app.clock import SYSTEM, Clock
 from app.config import Settings
 from app.errors import Conflict, InvalidInput, NotFound
-from app.gate.model import JobSet
+from app.gate.model import Job, JobSet
 from app.gate.service import Admitted, GateOptions, Rejected, decide
 from app.ledger.core import Ledger
 from app.ledger.documents import StatusDocuments
@@ -118,6 +119,31 @@ def recertify_request(old_payload: Mapping[str, Any], overrides: Mapping[str, An
 
 
 
+def pta_was_supplied(old_payload: Mapping[str, Any]) -> bool:
+    """Whether a certificate's PTA came with its request: its hash is not the one derived from its own jobs
+    and properties (the PTA itself is not stored, only its hash)."""
+    props = old_payload.get("properties") or {}
+    jobs = [Job(j["id"], Decimal(str(j["release"])), Decimal(str(j["wcet"])), Decimal(str(j["deadline"])))
+            for j in props["schedulability"]["jobs"]]
+    derived = canonical.pta_hash(canonical.derive_pta(jobs, {"timing": props.get("timing") or [],
+                                                             "probabilistic": props.get("probabilistic") or []}))
+    return bool(derived != old_payload["pta"]["hash"])
+
+
+def pta_overrides(old_payload: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """SPEC §14 "No silent changes": recertifying a certificate issued with a request-supplied PTA needs a PTA
+    again or `"pta": "derived"`; `"derived"` asks for the derived one whatever the old certificate had."""
+    out = dict(overrides)
+    pta = out.get("pta")
+    if pta == "derived":
+        out.pop("pta")
+        return out
+    if pta is None and pta_was_supplied(old_payload):
+        raise InvalidInput('the certificate was issued with a request-supplied PTA: send it again as "pta", '
+                           'or "pta": "derived" to have the CA derive one from the jobs', field="pta")
+    return out
+
+
 class Lifecycle:
     """The certificate lifecycle for one database and one signing key store."""
 
@@ -162,7 +188,7 @@ class Lifecycle:
         return row, payload
 
     def admit(self, req: AdmissionRequest, *, idempotency_key: str | None = None,
-              raw_body: bytes = b"") -> AdmissionOutcome:
+              raw_body: bytes = b"", actor: Mapping[str, Any] | None = None) -> AdmissionOutcome:
         """Decide a mission; issue a signed certificate or explain the rejection (SPEC §8).
 
         With an `idempotency_key` the first answer is kept and answered again for the same body; a different
@@ -184,7 +210,7 @@ class Lifecycle:
                 row, payload = self._issue(session, req, decision, policy, properties)
                 outcome = AdmissionOutcome(ADMITTED, {"decision": ADMITTED,
                                                       "certificate": docs.certificate_document(row)}, row.id)
-                record_admission(session.connection(), row, payload, self.clock.now())
+                record_admission(session.connection(), row, payload, self.clock.now(), actor)
             if idempotency_key is not None:
                 repo.keep_answer(session, idempotency_key, request_sha256, outcome.decision,
                                  jsonio.dumps(outcome.document), outcome.certificate_id, self.clock.now())
@@ -213,7 +239,8 @@ class Lifecycle:
                                field="Idempotency-Key")
         return AdmissionOutcome(kept.decision, dict(kept.document), kept.certificate_id)
 
-    def recertify(self, cert_id: str, overrides: Mapping[str, Any]) -> AdmissionOutcome:
+    def recertify(self, cert_id: str, overrides: Mapping[str, Any],
+                  actor: Mapping[str, Any] | None = None) -> AdmissionOutcome:
         """Run the gate on the old mission (with overrides); if admitted, issue a certificate that `supersedes`
         the old one, mark the old one `superseded_by` and revoke it (reason `superseded`) unless it is revoked
         already. A certificate that was already superseded is a conflict: recertify its successor instead.
@@ -223,8 +250,10 @@ class Lifecycle:
         if old.superseded_by is not None:
             raise Conflict(f"certificate {cert_id} is already superseded by {old.superseded_by}; recertify that one",
                            field="id")
+        old_payload = jsonio.loads(old.payload_json)
+        overrides = pta_overrides(old_payload, overrides)
         try:
-            req = AdmissionRequest.model_validate(recertify_request(jsonio.loads(old.payload_json), overrides))
+            req = AdmissionRequest.model_validate(recertify_request(old_payload, overrides))
         except ValidationError as exc:
             err = exc.errors()[0]
             where = ".".join(str(p) for p in err.get("loc", ())) or "body"
@@ -243,11 +272,11 @@ class Lifecycle:
                 if current.superseded_by is not None:
                     raise Conflict(f"certificate {cert_id} is already superseded by {current.superseded_by}",
                                    field="id")
-                record_admission(conn, row, payload, self.clock.now())
+                record_admission(conn, row, payload, self.clock.now(), actor)
                 current.superseded_by = row.id
                 session.add(current)
                 revoke_certificate(conn, cert_id, self.clock.now(), reason=rules.SUPERSEDED_REASON,
-                                   cause={"kind": "recertify"}, detail={"superseded_by": row.id})
+                                   cause={"kind": "recertify"}, detail={"superseded_by": row.id}, actor=actor)
                 session.commit()
             except BaseException:
                 session.rollback()
@@ -258,20 +287,21 @@ class Lifecycle:
 
     # ------------------------------------------------------------------------------------------------ revocation
 
-    def revoke(self, cert_id: str, comment: str | None = None) -> bool:
+    def revoke(self, cert_id: str, comment: str | None = None, actor: Mapping[str, Any] | None = None) -> bool:
         """Revoke by hand (reason `manual`); False if it was revoked already (it keeps its first reason)."""
         with Session(self.engine) as session:
             changed = revoke_certificate(session.connection(), cert_id, self.clock.now(),
                                          reason=rules.MANUAL_REASON, cause={"kind": "manual"},
-                                         detail={"comment": comment} if comment else None)
+                                         detail={"comment": comment} if comment else None, actor=actor)
             session.commit()
         if changed:
             self.ledger.appended()
         return changed
 
-    def revoke_and_sign(self, cert_id: str, comment: str | None = None) -> dict[str, Any]:
+    def revoke_and_sign(self, cert_id: str, comment: str | None = None,
+                        actor: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """`revoke`, then the certificate's signed status as read after the commit."""
-        self.revoke(cert_id, comment)
+        self.revoke(cert_id, comment, actor)
         with self.read_engine.connect() as conn:
             view = read_status(conn, cert_id, self.clock.now())
         return self.status_documents.document(view)

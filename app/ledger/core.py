@@ -7,7 +7,7 @@ apps (or two tests) in one process never share a committer or a wake-up list.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from sqlalchemy.engine import Engine
@@ -35,11 +35,14 @@ class Ledger:
         """The certificate's immutable facts, or NotFound."""
         return cert_meta_of(self.read_engine, cert_id)
 
-    def post_evidence(self, cert_id: str, role: str, robot_id: str | None, body: Any) -> IngestResult:
-        """Authorize (only the certificate's robot), validate (nothing locked yet), then store and commit."""
+    def post_evidence(self, cert_id: str, role: str, robot_id: str | None, body: Any,
+                      actor: Mapping[str, Any] | None = None) -> IngestResult:
+        """Authorize (only the certificate's robot), validate (nothing locked yet), then store and commit.
+
+        `actor` ({"token_id", "role", "robot_id"}) goes into every stored tuple's ledger body (SPEC §14)."""
         meta = self.facts(cert_id)
         authorize_robot(meta, role, robot_id)
-        return self.committer.submit(meta, prepare_evidence(meta, body))
+        return self.committer.submit(meta, prepare_evidence(meta, body), actor)
 
     def status(self, cert_id: str) -> StatusView:
         """The certificate's status now (expiry applied), or NotFound."""

@@ -6,7 +6,7 @@ Validation needs only the certificate's immutable facts (app/ledger/facts.py), s
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from decimal import Decimal
 from typing import Any
@@ -197,9 +197,30 @@ def evidence_lines(engine: Engine, cert_id: str, page: int = 2000) -> Iterator[b
             after = rows[-1][0]
 
 
+_ACTOR_PREFIX = '{"actor":'
+_actor_decoder = json.JSONDecoder()
+assert min(TUPLE_FIELDS) > "actor", "with_actor puts the actor first: it must sort before every tuple field"
+
+
+def with_actor(body_text: str, actor: Mapping[str, Any] | None) -> str:
+    """The stored body: the tuple's RFC 8785 text with `actor` added. "actor" sorts before every tuple field,
+    so it goes first and the text stays canonical without re-encoding the tuple (the hot path)."""
+    return _ACTOR_PREFIX + ("null" if actor is None else canonical_body(dict(actor))) + "," + body_text[1:]
+
+
+def without_actor(stored_text: str) -> str:
+    """The tuple's own text from a stored body (what a retry is compared with)."""
+    if not stored_text.startswith(_ACTOR_PREFIX):
+        return stored_text  # stored before entries carried an actor
+    _, end = _actor_decoder.raw_decode(stored_text, len(_ACTOR_PREFIX))
+    return "{" + stored_text[end + 1:]
+
+
 def evidence_line(body_text: str, ledger_seq: int, recorded_at: str) -> str:
-    """A stored evidence body back in its posted form: `t` and `robustness` as exact JSON numbers."""
+    """A stored evidence body back in its posted form (`t` and `robustness` as exact JSON numbers; the poster
+    is in the ledger entry, not in the tuple)."""
     d = json.loads(body_text)
+    d.pop("actor", None)
     d["t"] = Decimal(d["t"])
     if "robustness" in d:
         d["robustness"] = Decimal(d["robustness"])

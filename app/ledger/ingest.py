@@ -5,15 +5,16 @@ from __future__ import annotations
 import sqlite3
 import threading
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.engine import Connection, Engine
 
 from app.clock import SYSTEM, Clock
 from app.errors import Conflict, InternalError, StorageUnavailable
 from app.ledger import repository as repo
-from app.ledger.evidence import PreparedTuple
+from app.ledger.evidence import PreparedTuple, with_actor, without_actor
 from app.ledger.facts import CertMeta
 from app.ledger.hashing import format_recorded_at
 from app.ledger.models import IngestResult, LedgerHead
@@ -47,9 +48,14 @@ class AppendListeners:
             fn()
 
 
-def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple], recorded_at: str) -> IngestResult:
-    """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index."""
-    existing = repo.existing_evidence(conn, meta.id, [p.robot_seq for p in prepared])
+def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple], recorded_at: str,
+                actor: Mapping[str, Any] | None = None) -> IngestResult:
+    """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index.
+
+    Stored bodies carry the poster as `actor`; a retry is compared without it, so the same tuple resent with
+    another token of the same robot is still a duplicate, not a conflict."""
+    existing = {seq: without_actor(text) for seq, text in
+                repo.existing_evidence(conn, meta.id, [p.robot_seq for p in prepared]).items()}
     seen: dict[int, str] = {}
     new: list[PreparedTuple] = []
     duplicates = 0
@@ -63,7 +69,7 @@ def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple],
             continue
         seen[p.robot_seq] = p.body_text
         new.append(p)
-    entries = repo.append(conn, [(KIND_EVIDENCE, meta.id, p.body_text) for p in new], recorded_at)
+    entries = repo.append(conn, [(KIND_EVIDENCE, meta.id, with_actor(p.body_text, actor)) for p in new], recorded_at)
     repo.insert_evidence_index(conn, [(meta.id, p.robot_seq, e.seq) for p, e in zip(new, entries)])
     h = LedgerHead(entries[-1].seq, entries[-1].hash) if entries else repo.head(conn)
     return IngestResult(len(new), duplicates, h)
@@ -73,6 +79,7 @@ def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple],
 class _Job:
     meta: CertMeta
     prepared: list[PreparedTuple]
+    actor: Mapping[str, Any] | None = None
     result: IngestResult | None = None
     error: BaseException | None = None
     done: bool = False
@@ -99,9 +106,10 @@ class GroupCommitter:
         self.commits = 0
         self.batches = 0
 
-    def submit(self, meta: CertMeta, prepared: list[PreparedTuple]) -> IngestResult:
+    def submit(self, meta: CertMeta, prepared: list[PreparedTuple],
+               actor: Mapping[str, Any] | None = None) -> IngestResult:
         """Store a validated batch durably (with whatever batches arrive meanwhile); retries are counted."""
-        job = _Job(meta, prepared)
+        job = _Job(meta, prepared, actor)
         with self._cond:
             self._pending.append(job)
             while self._leading and not job.done:
@@ -131,7 +139,7 @@ class GroupCommitter:
                     recorded_at = format_recorded_at(self.clock.now())
                     for job in group:
                         try:
-                            job.result = store_batch(conn, job.meta, job.prepared, recorded_at)
+                            job.result = store_batch(conn, job.meta, job.prepared, recorded_at, job.actor)
                         except Conflict as exc:
                             job.error = exc
         except BaseException as exc:  # noqa: BLE001 - every batch of the group learns the commit failed

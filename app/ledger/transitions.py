@@ -28,14 +28,18 @@ KIND_STATUS = "status"
 KIND_REVOCATION = "revocation"
 
 
-def record_admission(conn: Connection, row: Certificate, payload: Mapping[str, Any], now: datetime) -> None:
-    """Inside the issuing transaction: the `admission` ledger entry and the certificate's initial status."""
+def record_admission(conn: Connection, row: Certificate, payload: Mapping[str, Any], now: datetime,
+                     actor: Mapping[str, Any] | None = None) -> None:
+    """Inside the issuing transaction: the `admission` ledger entry and the certificate's initial status.
+
+    `actor` ({"token_id", "role", "robot_id"}) is who asked for it (SPEC §14); None when no request did."""
     issued = utc(row.issued_at)
     body = ledger_value({
         "robot_id": row.robot_id, "mission_id": row.mission_id, "pta_hash": row.pta_hash,
         "jobset_sha256": row.jobset_sha256, "config_sha256": row.config_sha256, "cert_quality": row.cert_quality,
         "issued_at": format_recorded_at(issued), "expires_at": format_recorded_at(utc(row.expires_at)),
         "jws_sha256": hashlib.sha256(row.jws.encode("ascii")).hexdigest(), "supersedes": row.supersedes,
+        "actor": None if actor is None else dict(actor),
     })
     recorded_at = format_recorded_at(now)
     [entry] = repo.append(conn, [(KIND_ADMISSION, row.id, canonical_body(body))], recorded_at)
@@ -51,9 +55,14 @@ def transition_kind(tr: Transition) -> str:
 
 
 def apply_transitions(conn: Connection, old: StoredStatus, policy: CertificatePolicy, state: rules.CertState,
-                      transitions: list[Transition], recorded_at: str) -> tuple[StoredStatus, str | None]:
-    """Append the transitions' ledger entries and return the row to store (caller holds the lock)."""
-    entries = repo.append(conn, [(transition_kind(tr), old.certificate_id, canonical_body(ledger_value(tr.body())))
+                      transitions: list[Transition], recorded_at: str,
+                      actor: Mapping[str, Any] | None = None) -> tuple[StoredStatus, str | None]:
+    """Append the transitions' ledger entries and return the row to store (caller holds the lock).
+
+    Each body carries `actor`: the request's caller, or null for the worker's own transitions (SPEC §14)."""
+    who = None if actor is None else dict(actor)
+    entries = repo.append(conn, [(transition_kind(tr), old.certificate_id,
+                                  canonical_body(ledger_value({**tr.body(), "actor": who})))
                                  for tr in transitions], recorded_at)
     row = replace(old, state_json=state_text(state), version=old.version + 1)
     status = old.status
@@ -68,7 +77,8 @@ def apply_transitions(conn: Connection, old: StoredStatus, policy: CertificatePo
 
 
 def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason: str = rules.MANUAL_REASON,
-                       cause: Mapping[str, Any] | None = None, detail: Mapping[str, Any] | None = None) -> bool:
+                       cause: Mapping[str, Any] | None = None, detail: Mapping[str, Any] | None = None,
+                       actor: Mapping[str, Any] | None = None) -> bool:
     """Revoke (manual, or superseded by recertify): a ledger entry and the new status, in the caller's write
     transaction (the caller commits, then notifies the worker).
 
@@ -83,7 +93,7 @@ def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason:
     new_state, tr = rules.revoke(state, reason, cause or {"kind": "manual"}, detail)
     if tr is None:
         return False
-    row, due = apply_transitions(conn, stored, meta.policy, new_state, [tr], format_recorded_at(now))
+    row, due = apply_transitions(conn, stored, meta.policy, new_state, [tr], format_recorded_at(now), actor)
     if not repo.update_statuses(conn, [(row, stored.version, due)]):
         raise Conflict("the certificate's status changed concurrently; retry", field="id")
     return True

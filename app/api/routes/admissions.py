@@ -27,7 +27,8 @@ def post_admission(body: AdmissionRequest, request: Request, principal: Principa
     """Decide a mission's EDF feasibility; issue a signed certificate (201) or explain the rejection (200)."""
     require(principal, "fleet")
     key = None if idempotency_key is None else f"{principal.token_id}:{idempotency_key}"
-    outcome = lifecycle.admit(body, idempotency_key=key, raw_body=getattr(request.state, "raw_body", b""))
+    outcome = lifecycle.admit(body, idempotency_key=key, raw_body=getattr(request.state, "raw_body", b""),
+                              actor=principal.actor())
     return admission_response(outcome)
 
 

@@ -79,7 +79,7 @@ def _post_as(ledger: Ledger, token: str | None, cert_id: str, body: Any) -> Inge
     """Authenticate the bearer token (unknown or revoked tokens are refused), then post the evidence."""
     with Session(ledger.read_engine) as s:
         principal = authenticate(s, token)
-    return ledger.post_evidence(cert_id, principal.role, principal.robot_id, body)
+    return ledger.post_evidence(cert_id, principal.role, principal.robot_id, body, actor=principal.actor())
 
 
 @router.get("/v1/certificates/{cert_id}/evidence", response_class=StreamingResponse,

@@ -112,7 +112,7 @@ async def post_revoke(cert_id: str, request: Request, principal: PrincipalDep, l
     """
     require(principal, "fleet")
     comment = _comment(await _optional_json(request))
-    doc = await run_in_threadpool(lifecycle.revoke_and_sign, cert_id, comment)
+    doc = await run_in_threadpool(lifecycle.revoke_and_sign, cert_id, comment, principal.actor())
     return JSONResponse(doc)
 
 
@@ -146,5 +146,5 @@ async def post_recertify(cert_id: str, request: Request, principal: PrincipalDep
         overrides = {} if raw is None else RecertifyRequest.model_validate(raw).model_dump(exclude_none=True)
     except ValidationError as exc:
         raise RequestValidationError(exc.errors()) from None
-    outcome = await run_in_threadpool(lifecycle.recertify, cert_id, overrides)
+    outcome = await run_in_threadpool(lifecycle.recertify, cert_id, overrides, principal.actor())
     return admission_response(outcome)
