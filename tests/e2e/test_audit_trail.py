@@ -70,6 +70,8 @@ def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: 
     call(None, "GET", "/no/such/path", "unmatched", 404)
     call(fleet, "GET", "/v1/certificates?robot=amr-a", "/v1/certificates", 422)
 
+    with server.client(auditor) as c:
+        ledger = [json.loads(x) for x in c.get("/v1/ledger/entries", params={"from": 1}).text.splitlines()]
     server.stop()  # flush: every line is written before the process exits
     lines = access_lines(server)
     ours = [ln for ln in lines if ln["route"] != "/healthz" or ln["token_id"] is not None]
@@ -84,6 +86,17 @@ def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: 
     for s in secrets:
         assert s not in log_text
     assert "end of shift" not in log_text and "amr-a" not in "".join(json.dumps(ln) for ln in lines)
+
+    def actor(token: str, role: str, robot_id: str | None = None) -> dict[str, Any]:
+        return {"token_id": token_id(token), "role": role, "robot_id": robot_id}
+
+    assert [(e["kind"], e["certificate_id"], e["body"]["actor"]) for e in ledger] == [
+        ("admission", cid, actor(fleet, "fleet")),
+        ("evidence", cid, actor(robot, "robot", "amr-a")),
+        ("admission", new, actor(fleet, "fleet")),
+        ("revocation", cid, actor(fleet, "fleet")),    # superseded by the recertification
+        ("revocation", new, actor(fleet, "fleet")),    # the manual revocation
+    ]
 
     events = audit.read(server.data_dir)
     assert [(e["event"], e["by"]) for e in events if e["token_id"] == made["id"]] == [
