@@ -236,8 +236,11 @@ def cmd_verify(args: argparse.Namespace) -> int:
             result = st
             words = f"{'VALID' if st == 'valid' else st.upper()}: signed status for {summary['certificate_id']}" \
                     f" verified: {st}"
-    if kind == "certificate" and args.check_status:
+    # Naming a server means asking it too: `verify cert.jws --server URL` must not call a revoked one valid.
+    if kind == "certificate" and (args.check_status or args.server):
         return _check_status(args, answer, summary, jwks, words)
+    if kind == "certificate":
+        words += "; status not checked (offline: add --check-status to ask the server)"
     answer["result"] = result
     human(args, words)
     machine(args, answer)
@@ -546,7 +549,8 @@ def register(sub: Any) -> None:
     p.add_argument("file", help="file holding the compact JWS (or a JSON answer with a 'jws' field)")
     p.add_argument("--jwks", help="JWKS file (else fetched from --server)")
     p.add_argument("--check-status", action="store_true",
-                   help="also fetch and verify the certificate's signed status (exit 5 when revoked or expired)")
+                   help="also fetch and verify the certificate's signed status (exit 5 when revoked or expired); "
+                        "implied by --server")
     client_args(p, token=False)
     p.set_defaults(func=cmd_verify)
 

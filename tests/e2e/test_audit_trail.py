@@ -49,8 +49,9 @@ def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: 
     call(auditor, "GET", f"/v1/certificates/{cid}/smt", "/v1/certificates/{cert_id}/smt", 200, cid)
     call(None, "GET", f"/v1/certificates/{cid}/status", "/v1/certificates/{cert_id}/status", 200, cid)
     job = a["certificate"]["payload"]["properties"]["schedulability"]["jobs"][0]["id"]
-    tup = {"seq": 1, "t": 1, "property_id": "leg_deadlines", "job_id": job, "robustness": 1,
-           "pta_hash": a["certificate"]["payload"]["pta"]["hash"]}
+    tup = {"seq": 1, "t": 1, "property_id": "leg_deadlines", "job_id": job, "robustness": 1000,
+           "pta_hash": a["certificate"]["payload"]["pta"]["hash"],
+           "config_sha256": a["certificate"]["payload"]["bindings"]["config_sha256"]}
     call(robot, "POST", f"/v1/certificates/{cid}/evidence", "/v1/certificates/{cert_id}/evidence", 202, cid,
          json={"tuples": [tup]})
     call(auditor, "GET", f"/v1/certificates/{cid}/evidence", "/v1/certificates/{cert_id}/evidence", 200, cid)
@@ -70,8 +71,8 @@ def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: 
     call(None, "GET", "/no/such/path", "unmatched", 404)
     call(fleet, "GET", "/v1/certificates?robot=amr-a", "/v1/certificates", 422)
 
-    with server.client(auditor) as c:
-        ledger = [json.loads(x) for x in c.get("/v1/ledger/entries", params={"from": 1}).text.splitlines()]
+    listed = call(auditor, "GET", "/v1/ledger/entries", "/v1/ledger/entries", 200, params={"from": 1})
+    ledger = [json.loads(x) for x in listed.text.splitlines()]
     server.stop()  # flush: every line is written before the process exits
     lines = access_lines(server)
     ours = [ln for ln in lines if ln["route"] != "/healthz" or ln["token_id"] is not None]
@@ -90,7 +91,9 @@ def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: 
     def actor(token: str, role: str, robot_id: str | None = None) -> dict[str, Any]:
         return {"token_id": token_id(token), "role": role, "robot_id": robot_id}
 
-    assert [(e["kind"], e["certificate_id"], e["body"]["actor"]) for e in ledger] == [
+    # The policy worker may add its own status entries meanwhile; those say actor null.
+    assert all(e["kind"] in ("status", "revocation") for e in ledger if e["body"]["actor"] is None)
+    assert [(e["kind"], e["certificate_id"], e["body"]["actor"]) for e in ledger if e["body"]["actor"]] == [
         ("admission", cid, actor(fleet, "fleet")),
         ("evidence", cid, actor(robot, "robot", "amr-a")),
         ("admission", new, actor(fleet, "fleet")),

@@ -49,6 +49,8 @@ def test_admit_json_out_verify_check_status_revoke(server: Server, fleet_file: P
     assert (tmp_path / "a.jws").read_text().strip() == answer["certificate"]["jws"]
     assert "admitted" in out.stderr
 
+    with server.client() as anyone:
+        (tmp_path / "jwks.json").write_text(anyone.get("/.well-known/jwks.json").text)
     ok = server.cli("verify", str(tmp_path / "a.jws"), "--check-status", "--server", server.url)
     assert ok.returncode == 0 and ok.stdout.startswith("VALID certificate"), ok.stdout + ok.stderr
 
@@ -65,6 +67,10 @@ def test_admit_json_out_verify_check_status_revoke(server: Server, fleet_file: P
     bad = server.cli("verify", str(tmp_path / "a.jws"), "--check-status", "--server", server.url)
     assert bad.returncode == 5, bad.stdout + bad.stderr
     assert bad.stdout.startswith("REVOKED") and "VALID" not in bad.stdout.replace("INVALID", "")
+    implied = server.cli("verify", str(tmp_path / "a.jws"), "--server", server.url)  # naming the server asks it
+    assert implied.returncode == 5 and implied.stdout.startswith("REVOKED"), implied.stdout + implied.stderr
+    offline = server.cli("verify", str(tmp_path / "a.jws"), "--jwks", str(tmp_path / "jwks.json"))
+    assert offline.returncode == 0 and "status not checked" in offline.stdout, offline.stdout + offline.stderr
     as_json = server.cli("verify", str(tmp_path / "a.jws"), "--check-status", "--server", server.url, "--json")
     assert as_json.returncode == 5 and json.loads(as_json.stdout)["result"] == "revoked"
     # A signed revoked status on its own is verified, and still not called valid.
