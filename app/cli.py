@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                             metavar="ACTION")
     p = led.add_parser("verify", help="recompute the hash chain (local --data-dir, or --server URL); exit 4 if broken")
     _data_dir_arg(p)
-    client_args(p)
+    client_args(p, data_dir=False)
     p.set_defaults(func=cmd_ledger_verify)
     client.register_ledger(led)  # remote ledger head / entries
 

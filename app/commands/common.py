@@ -43,7 +43,8 @@ class CommandError(Exception):
         self.exit_code = exit_code
 
 
-def client_args(p: argparse.ArgumentParser, *, token: bool = True, out_help: str | None = None) -> None:
+def client_args(p: argparse.ArgumentParser, *, token: bool = True, out_help: str | None = None,
+                data_dir: bool = True) -> None:
     """--server, --token/--token-file, --cacert, --json and --out, shared by every command that talks HTTP."""
     p.add_argument("--server", default=None,
                    help=f"CA base URL (default: $VERIROS_SERVER, else {DEFAULT_SERVER})")
@@ -55,7 +56,7 @@ def client_args(p: argparse.ArgumentParser, *, token: bool = True, out_help: str
     p.add_argument("--cacert", default=None,
                    help="CA bundle (PEM) to trust for an https:// server (or $VERIROS_CACERT)")
     p.add_argument("--json", action="store_true", help="machine answer (JSON) on stdout; human text on stderr")
-    if not any("--data-dir" in a.option_strings for a in p._actions):
+    if data_dir:
         # SPEC §9: every command takes --data-dir; a client command talks HTTP and does not read it.
         p.add_argument("--data-dir", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=out_help or "also write the JSON answer to this file")
