@@ -15,13 +15,15 @@ from typing import Any
 
 def cmd_migrate(args: argparse.Namespace) -> int:
     """Apply every migration up to head; print the revision before and after."""
-    from app.config import Settings
+    from app.config import load_settings
     from app.db import current_revision, head_revision, upgrade
 
-    settings = Settings(data_dir=Path(args.data_dir)) if args.data_dir else Settings()
+    settings = load_settings(data_dir=Path(args.data_dir)) if args.data_dir else load_settings()
     if settings.db_url is None and not (settings.data_dir / "veriros.db").exists():
-        print(f"veriros: note: created a new database in {settings.data_dir.resolve()}", file=sys.stderr)
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+        # SPEC §14: only init and serve create a CA; a mistyped --data-dir must not become one here.
+        print(f"veriros: no database in {settings.data_dir.resolve()}: is --data-dir (or $VERIROS_DATA_DIR) the "
+              "directory `veriros serve` uses? (`veriros init` creates a new CA)", file=sys.stderr)
+        return 1
     before = current_revision(settings.database_url)
     upgrade(settings.database_url)
     after = head_revision()

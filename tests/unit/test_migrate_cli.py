@@ -12,7 +12,7 @@ from app.db import alembic_config, current_revision, head_revision
 
 
 def _behind(data: Path) -> str:
-    assert main(["migrate", "--data-dir", str(data)]) == 0
+    assert main(["init", "--data-dir", str(data)]) == 0
     url = f"sqlite:///{data / 'veriros.db'}"
     command.downgrade(alembic_config(url), "0001")
     return url
@@ -39,3 +39,8 @@ def test_migrate_brings_the_database_to_head_and_says_so(tmp_path: Path,
     assert main(["migrate", "--data-dir", str(tmp_path)]) == 0
     assert "already at head" in capsys.readouterr().out
     assert main(["ledger", "verify", "--data-dir", str(tmp_path)]) == 0
+
+
+def test_migrate_refuses_a_directory_without_a_database(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["migrate", "--data-dir", str(tmp_path / "typo")]) == 1
+    assert "no database in" in capsys.readouterr().err and not (tmp_path / "typo").exists()
