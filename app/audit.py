@@ -13,6 +13,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from app.errors import StorageUnavailable
+
 AUDIT_FILE = "audit.jsonl"
 log = logging.getLogger("veriros.audit")
 
@@ -23,12 +25,16 @@ def record(data_dir: Path, event: str, **fields: Any) -> dict[str, Any]:
     text = json.dumps(line, separators=(",", ":"), sort_keys=True)
     path = data_dir / AUDIT_FILE
     # O_APPEND writes of one short line are atomic, so the CLI and the server may append concurrently.
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
     try:
-        os.write(fd, (text + "\n").encode("utf-8"))
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+        try:
+            os.write(fd, (text + "\n").encode("utf-8"))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        # e.g. the file was created by another user (run the CLI as the service's user); say so, no 500.
+        raise StorageUnavailable(f"cannot write the audit log {AUDIT_FILE}: {exc.strerror}") from None
     log.info(text)
     return line
 

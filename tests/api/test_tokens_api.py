@@ -70,3 +70,12 @@ def test_an_expired_token_is_401(client: TestClient, make_token: Callable[..., s
     r = client.get("/v1/certificates", headers={"Authorization": f"Bearer {past}"})
     assert r.status_code == 401 and "expired" in r.json()["error"]["message"]
     assert client.get("/v1/certificates", headers={"Authorization": f"Bearer {future}"}).status_code == 200
+
+
+def test_an_unwritable_audit_log_is_503_not_500(client: TestClient, auth: Any, settings: Settings) -> None:
+    admin = auth("admin")
+    path = settings.data_dir / audit.AUDIT_FILE
+    path.unlink(missing_ok=True)
+    path.mkdir()  # cannot be opened for appending, whoever runs the tests
+    r = client.post("/v1/tokens", json={"role": "fleet"}, headers=admin)
+    assert r.status_code == 503 and "audit log" in r.json()["error"]["message"], r.text
