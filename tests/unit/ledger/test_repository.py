@@ -82,7 +82,7 @@ def test_a_row_edited_behind_the_databases_back_is_found(db: tuple[str, Engine],
     raw.execute("""UPDATE ledger_entries SET body = '{"i":30}' WHERE seq = 3""")
     raw.commit()
     raw.close()
-    assert cli_main(["ledger", "verify", "--data-dir", str(data_dir)]) == 1
+    assert cli_main(["ledger", "verify", "--data-dir", str(data_dir)]) == 4  # exit 4: verification failed
     captured = capsys.readouterr()
     assert json.loads(captured.out) == {"ok": False, "entries": 5, "first_bad_seq": 3}
     assert "seq 3" in captured.err
