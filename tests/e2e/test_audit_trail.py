@@ -4,12 +4,25 @@ status, token id, certificate id; never a secret or a body), and who did what in
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from app import audit
-from tests.conftest import CASES
 from tests.e2e.conftest import Server
+from tests.support import CASES
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    """A fresh server per test: these tests count certificates, ledger entries and log lines from zero."""
+    srv = Server(tmp_path / "ca").start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 
 def token_id(token: str) -> str:
@@ -27,8 +40,9 @@ def access_lines(srv: Server) -> list[dict[str, Any]]:
 
 
 def test_every_operation_once_leaves_one_access_line_and_an_audit_trail(server: Server, tmp_path: Path) -> None:
-    admin, fleet, auditor = server.token("admin"), server.token("fleet"), server.token("auditor")
-    robot = server.token("robot", "amr-a")
+    # Made the operator's way (`veriros token create`), so each is an audit event too.
+    admin, fleet, auditor = server.cli_token("admin"), server.cli_token("fleet"), server.cli_token("auditor")
+    robot = server.cli_token("robot", "amr-a")
     secrets = [t.split(".")[1] for t in (admin, fleet, auditor, robot)]
     done: list[tuple[str, str, int, str | None, str | None]] = []  # method, route, status, token id, cert id
 

@@ -6,14 +6,25 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from app.localserver import VERIROS
-from tests.conftest import CASES
 from tests.e2e.conftest import Server
+from tests.support import CASES
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    """A fresh server per test: these tests count certificates, ledger entries and log lines from zero."""
+    srv = Server(tmp_path / "ca").start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 
 def write(path: Path, obj: Any) -> Path:

@@ -10,18 +10,30 @@ import ssl
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 from app.localserver import VERIROS, free_port
-from tests.conftest import CASES
 from tests.e2e.conftest import Server
+from tests.support import CASES
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    """A fresh server per test: these tests count certificates, ledger entries and log lines from zero."""
+    srv = Server(tmp_path / "ca").start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 
 def self_signed(tmp: Path) -> tuple[Path, Path]:
