@@ -31,6 +31,7 @@ from app.certs.keys import KeyStore
 from app.clock import SYSTEM, Clock
 from app.config import Settings, get_settings
 from app.db import make_engine, upgrade
+from app.gate import parallel as gate_parallel
 from app.gate import smt
 from app.ledger.core import Ledger
 from app.metrics import Metrics
@@ -101,6 +102,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
         keystore.ensure()
         app.state.keystore = keystore
         smt.warm_up()
+        gate_parallel.start(settings.gate_workers)  # Z3 worker processes, spawned in the background
         extras: list[Any] = []
         app.state.ledger = Ledger(app.state.engine, app.state.read_engine, clock=clock)
         extras.append(app.state.ledger)
