@@ -7,7 +7,7 @@ row (their payloads included: 70 ms at 10 000 certificates). `expires_at` is in 
 (expiry is computed when read) counts without reading the rows.
 
 Revision ID: 0006
-Revises: 0002
+Revises: 0004
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 from alembic import op
 
 revision = "0006"
-down_revision = "0002"
+down_revision = "0004"
 branch_labels = None
 depends_on = None
 
