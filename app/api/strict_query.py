@@ -45,7 +45,8 @@ def _route_query(route: object) -> _RouteQuery:
 
 def reject_unknown_query(request: Request) -> None:
     """Refuse any query parameter the matched route does not declare (after authenticating, where needed)."""
-    if not request.query_params:
+    # Only the JSON API under /v1: the dashboard's pages read their own query strings (filters, `next`).
+    if not request.query_params or not request.url.path.startswith("/v1/"):
         return
     route = request.scope.get("route")
     if route is None:
