@@ -137,8 +137,8 @@ class Plan:
 
 
 def tightest_window(d: Sequence[int], finish: Sequence[int], pj: Sequence[int], ps: Sequence[int],
-                    pe: Sequence[int], r: Sequence[int]) -> tuple[TightWindow, int, int, int | None]:
-    """W from the EDF schedule (see the module docstring): (W, t1, f_k, index of W's first piece or None)."""
+                    pe: Sequence[int], r: Sequence[int]) -> TightWindow:
+    """W from the EDF schedule (see the module docstring)."""
     n = len(d)
     k = min(range(n), key=lambda i: (d[i] - finish[i], i))
     last = -1
@@ -147,7 +147,7 @@ def tightest_window(d: Sequence[int], finish: Sequence[int], pj: Sequence[int], 
             last = idx
             break
     if last < 0:  # C_k = 0: k alone, in [r_k, d_k]
-        return TightWindow(k, k, (k,)), r[k], r[k], None
+        return TightWindow(k, k, (k,))
     dk = d[k]
     first = last
     while first > 0 and pe[first - 1] == ps[first] and d[pj[first - 1]] <= dk:
@@ -158,7 +158,7 @@ def tightest_window(d: Sequence[int], finish: Sequence[int], pj: Sequence[int], 
     if a < 0:  # pragma: no cover - proved: the job running at t1 was released at t1
         raise RuntimeError("witness: the tightest stretch does not start at a release")
     b = min((j for j in jobs if d[j] == dk))
-    return TightWindow(a, b, jobs), t1, pe[last], first
+    return TightWindow(a, b, jobs)
 
 
 @dataclass(frozen=True)
@@ -176,7 +176,7 @@ def plan(js: JobSet, finish: Sequence[int], pj: Sequence[int], ps: Sequence[int]
     """Cut the EDF witness of a feasible set into parts (see the module docstring for the soundness)."""
     n = len(js)
     r, c, d = js.r, js.c, js.d
-    window, _, _, _ = tightest_window(d, finish, pj, ps, pe, r)
+    window = tightest_window(d, finish, pj, ps, pe, r)
     npieces = len(pj)
     cuts: list[int] = []           # piece positions where a new part starts
     reason: str
