@@ -77,7 +77,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(settings, run_worker=not args.no_worker)
+    app = create_app(settings, run_worker=False)
+    if not args.no_worker:  # the worker runs in a supervised child process, out of the API's GIL
+        from app.policy.supervisor import attach
+
+        attach(app, settings.database_url, poll_s=settings.worker_poll_s)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     return 0
 
@@ -308,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     _data_dir_arg(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
+    p.add_argument("--no-worker", action="store_true", help="do not start the policy worker process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_serve)
 
