@@ -1,8 +1,10 @@
 """Evidence ingestion, evidence -> status latency and status queries (SPEC §10), each next to a baseline.
 
 * ingestion: batches of 100 tuples, durable (WAL, synchronous=FULL, 202 only after COMMIT), over HTTP to a real
-  `veriros serve` from several robots at once, and in-process through the ledger (no HTTP). Baseline:
-  a bare SQLite loop inserting rows of the same size in transactions of 100 on the same disk, same run.
+  `veriros serve` (which runs the policy worker in its child process) from several robots at once, then
+  `serve --no-worker` (the API alone), and in-process through the ledger (no HTTP). Baselines: a bare SQLite
+  loop inserting rows of the same size in transactions of 100 on the same disk, same run, plain and chained
+  (each row hashing the previous one, SPEC §17).
 * evidence -> status: background robots keep the ledger busy at a fixed tuples/s rate while a probe robot
   posts tuples that flip its certificate valid <-> degraded; latency = from the 202 to the first status
   answer that shows the change (polled every 2 ms), and the server-side gap between the evidence entry and the
@@ -14,11 +16,11 @@ Usage: python -m bench bench_ingest   (or python bench/bench_ingest.py [--quick]
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
 import sqlite3
-import subprocess
 import sys
 import tempfile
 import threading
@@ -115,8 +117,12 @@ class RawHTTP:
 # ---------------------------------------------------------------------------------------------------- baseline
 
 
-def bare_sqlite(path: Path, batches: int) -> float:
-    """Tuples/s of a bare loop: BEGIN IMMEDIATE, executemany 100 rows like ledger rows, COMMIT (fsync)."""
+def bare_sqlite(path: Path, batches: int, *, chained: bool = False) -> float:
+    """Tuples/s of a bare loop: BEGIN IMMEDIATE, executemany 100 rows like ledger rows, COMMIT (fsync).
+
+    `chained` is SPEC §17's baseline: each row carries the SHA-256 of the previous row's hash and its own body,
+    and each batch reads the head first, as the ledger does; without it the hashes are constants.
+    """
     c = sqlite3.connect(path, isolation_level=None)
     c.execute("PRAGMA journal_mode=WAL")
     c.execute("PRAGMA synchronous=FULL")
@@ -124,14 +130,23 @@ def bare_sqlite(path: Path, batches: int) -> float:
     row_body = json.dumps(timing_tuple({"payload": {"pta": {"hash": "sha256:" + "a" * 64}}}, 17, 1.9),
                           sort_keys=True, separators=(",", ":"))
     seq = 0
+    prev = "0" * 64
     t0 = time.perf_counter()
     for _ in range(batches):
         c.execute("BEGIN IMMEDIATE")
+        if chained:
+            last = c.execute("SELECT seq, h FROM t ORDER BY seq DESC LIMIT 1").fetchone()
+            seq, prev = last if last else (0, "0" * 64)
         rows = []
         for _ in range(BATCH):
             seq += 1
-            rows.append((seq, "evidence", "cert_" + "0" * 24, row_body, "2025-01-01T00:00:00.000000Z", "f" * 64,
-                         "e" * 64))
+            if chained:
+                h = hashlib.sha256(f"{prev}|{seq}|evidence|{row_body}".encode()).hexdigest()
+                rows.append((seq, "evidence", "cert_" + "0" * 24, row_body, "2025-01-01T00:00:00.000000Z", prev, h))
+                prev = h
+            else:
+                rows.append((seq, "evidence", "cert_" + "0" * 24, row_body, "2025-01-01T00:00:00.000000Z",
+                             "f" * 64, "e" * 64))
         c.executemany("INSERT INTO t VALUES (?,?,?,?,?,?,?)", rows)
         c.execute("COMMIT")
     dt = time.perf_counter() - t0
@@ -314,6 +329,8 @@ def main() -> None:
         tmp = Path(tmp_s)
         base = bare_sqlite(tmp / "bare.db", 100 if QUICK else 400)
         rows.append(("bare SQLite insert loop, batches of 100, durable", f"{base:,.0f} tuples/s", "baseline", ""))
+        chain = bare_sqlite(tmp / "chain.db", 100 if QUICK else 400, chained=True)
+        rows.append(("bare SQLite chained-insert loop (SPEC 17 baseline)", f"{chain:,.0f} tuples/s", "baseline", ""))
         svc = service_ingest(tmp / "svc", 50 if QUICK else 300)
         rows.append(("ledger service ingest (no HTTP), batches of 100", f"{svc:,.0f} tuples/s",
                      f"{svc / base:.2f}x baseline", ""))
@@ -321,8 +338,9 @@ def main() -> None:
         try:
             with srv.client(srv.token("fleet")) as fleet:
                 rate, lat = http_ingest(srv, fleet, robots=8, batches_each=15 if QUICK else 60)
-                rows.append(("HTTP ingest, 8 robots, batches of 100, durable", f"{rate:,.0f} tuples/s",
-                             f"{rate / base:.2f}x baseline", ">= 20,000 tuples/s"))
+                rows.append(("HTTP ingest, plain serve (worker child), 8 robots, 100/batch, durable",
+                             f"{rate:,.0f} tuples/s", f"{rate / chain:.2f}x chained, {rate / base:.2f}x bare",
+                             ">= 0.3x chained, >= 30,000 tuples/s"))
                 rows.append(("  request latency (100 tuples)", f"p50 {pct(lat, 50) * 1000:.1f} ms",
                              f"p99 {pct(lat, 99) * 1000:.1f} ms", ""))
                 lt = latency(srv, fleet, rate=5000, seconds=10 if QUICK else 30, probes=40 if QUICK else 200)
@@ -333,19 +351,12 @@ def main() -> None:
                              f"p50 {lt['server_p50'] * 1000:.0f} ms", ""))
                 certs = [admit(fleet, mission(f"q-{i}")) for i in range(20)]
             split = Server(tmp / "split").start("--no-worker")
-            worker = subprocess.Popen([str(Path(sys.executable).with_name("veriros")), "worker", "--data-dir",
-                                       str(split.data_dir)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            try:
+            try:  # the API alone, no policy worker anywhere: what the worker child costs the API
                 with split.client(split.token("fleet")) as f2:
-                    rate2, lat2 = http_ingest(split, f2, robots=8, batches_each=15 if QUICK else 60)
-                    rows.append(("HTTP ingest, worker in its own process (veriros worker)", f"{rate2:,.0f} tuples/s",
-                                 f"{rate2 / base:.2f}x baseline", ">= 20,000 tuples/s"))
-                    lt2 = latency(split, f2, rate=5000, seconds=10 if QUICK else 20, probes=40 if QUICK else 100)
-                    rows.append((f"  evidence -> status visible at {lt2['rate']:,.0f} tuples/s, same split",
-                                 f"p99 {lt2['p99'] * 1000:.0f} ms", f"p50 {lt2['p50'] * 1000:.0f} ms", "p99 <= 250 ms"))
+                    rate2, _ = http_ingest(split, f2, robots=8, batches_each=15 if QUICK else 60)
+                    rows.append(("HTTP ingest, serve --no-worker (no policy at all)", f"{rate2:,.0f} tuples/s",
+                                 f"{rate2 / chain:.2f}x chained; worker child {rate / rate2:.2f}x this", ""))
             finally:
-                worker.terminate()
-                worker.wait(timeout=30)
                 split.stop()
             paths = [f"/v1/certificates/{c['id']}/status" for c in certs]
             secs = 3 if QUICK else 8
@@ -353,7 +364,7 @@ def main() -> None:
             qs = query_rate(srv, paths, 8, secs)
             rows.append(("GET /healthz, 8 client threads", f"{hz:,.0f} req/s", "baseline", ""))
             rows.append(("GET .../status (signed), 8 client threads", f"{qs:,.0f} req/s", f"{qs / hz:.2f}x /healthz",
-                         ">= 2,000 req/s"))
+                         ">= 3,000 req/s"))
         finally:
             srv.stop()
     width = max(len(r[0]) for r in rows)
