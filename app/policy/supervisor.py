@@ -76,13 +76,15 @@ class WorkerSupervisor:
 
     def notify(self) -> None:
         """Wake the child now (an append committed); never blocks, never fails."""
-        proc = self.proc
-        if proc is None or proc.stdin is None:
-            return
-        try:
-            os.write(proc.stdin.fileno(), b"\0")
-        except (OSError, ValueError):  # full pipe (it is awake anyway), a dead child, a closed file
-            pass
+        # Under the lock: the descriptor must not be closed (and its number reused) between fileno and write.
+        with self._lock:
+            proc = self.proc
+            if proc is None or proc.stdin is None or proc.stdin.closed:
+                return
+            try:
+                os.write(proc.stdin.fileno(), b"\0")
+            except OSError:  # a full pipe (the child is awake anyway) or a dead child
+                pass
 
     def _spawn(self) -> None:
         with self._lock:
@@ -109,6 +111,9 @@ class WorkerSupervisor:
             code = proc.wait()
             if self._stopping.is_set():
                 return
+            with self._lock:  # the dead child's lifeline: close it, or every restart leaks a descriptor
+                if proc.stdin is not None:
+                    proc.stdin.close()
             if self.monotonic() - started >= HEALTHY_AFTER_S:
                 backoff = BACKOFF_START_S
             log.warning("the policy worker process (pid %d) exited with %s; restarting in %.1f s", proc.pid,
@@ -128,12 +133,12 @@ class WorkerSupervisor:
         with self._lock:
             self._stopping.set()
             proc = self.proc
-        if proc is not None:
-            if proc.stdin is not None:
+            if proc is not None and proc.stdin is not None:
                 try:
                     proc.stdin.close()
                 except OSError:
                     pass
+        if proc is not None:
             try:
                 proc.wait(timeout)
             except subprocess.TimeoutExpired:
