@@ -79,7 +79,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings, run_worker=False)
     if not args.no_worker:  # the worker runs in a supervised child process, out of the API's GIL
-        from app.policy.supervisor import attach
+        from app.worker_process import attach
 
         attach(app, settings.database_url, poll_s=settings.worker_poll_s)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)

@@ -39,7 +39,7 @@ def serve(data_dir: str, port: int) -> None:
     from app.api.responses import JSONResponse
     from app.config import Settings
     from app.main import create_app
-    from app.policy.supervisor import attach
+    from app.worker_process import attach
 
     logging.basicConfig(level=logging.WARNING)
     settings = Settings(data_dir=Path(data_dir))

@@ -16,7 +16,7 @@ app.policy.supervisor`) and supervises it:
   already means "wake up"), which wakes the child at once; without it the child still polls the ledger head
   every `worker_poll_s` (20 ms by default). The API reads each status from the database, so a status the
   child commits is visible to the next request.
-- Lifespan: `attach` starts the child after the app's own start-up (which migrates the database) and stops it
+- Lifespan: `app.worker_process.attach` starts the child after the app's own start-up (which migrates the database) and stops it
   in the app's shutdown, before uvicorn re-raises SIGTERM/SIGINT and the process ends.
 - Own session: the child does not get the terminal's Ctrl-C; serve stops it through the lifeline, so a child
   never exits (and gets restarted) in the moment before serve itself shuts down.
@@ -25,7 +25,6 @@ app.policy.supervisor`) and supervises it:
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 import os
 import signal
@@ -33,11 +32,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
+from collections.abc import Callable
 from typing import IO, Any
-
-from fastapi import FastAPI
 
 log = logging.getLogger("veriros.worker")
 
@@ -150,25 +146,6 @@ class WorkerSupervisor:
         if self._thread is not None:
             self._thread.join(timeout)
         self.proc = None
-
-
-def attach(app: FastAPI, database_url: str, *, poll_s: float = 0.02) -> None:
-    """Run the policy worker child for as long as `app`'s lifespan runs (inside it, after start-up)."""
-    inner = app.router.lifespan_context
-
-    @asynccontextmanager
-    async def lifespan(a: FastAPI) -> AsyncIterator[Any]:
-        async with inner(a) as state:
-            sup = WorkerSupervisor(database_url, poll_s=poll_s).start()
-            a.state.worker_process = sup
-            unregister = a.state.ledger.listeners.add(sup.notify)
-            try:
-                yield state
-            finally:
-                unregister()
-                await asyncio.to_thread(sup.stop)
-
-    app.router.lifespan_context = lifespan
 
 
 def _describe(code: int) -> str:
