@@ -90,7 +90,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     handler.setFormatter(logging.Formatter("%(message)s"))
     access.addHandler(handler)
     access.propagate = False
-    app = create_app(settings, run_worker=not args.no_worker)
+    app = create_app(settings, run_worker=False)
+    if not args.no_worker:  # the worker runs in a supervised child process, out of the API's GIL
+        from app.worker_process import attach
+
+        attach(app, settings.database_url, poll_s=settings.worker_poll_s)
     # uvicorn's own access log is off: the app writes one JSON line per request (app/accesslog.py) instead.
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,
                 ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
@@ -235,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     _data_dir_arg(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
+    p.add_argument("--no-worker", action="store_true", help="do not start the policy worker process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--tls-cert", help="PEM certificate (chain) to serve HTTPS directly")
     p.add_argument("--tls-key", help="PEM private key for --tls-cert")
