@@ -53,7 +53,7 @@ class TileRef:
 
     def first_leaf(self) -> int:
         """Index of the first leaf this tile (or bundle) covers."""
-        return self.index * TILE_WIDTH ** ((self.level or 0) + 1)
+        return self.index << (TILE_HEIGHT * ((self.level or 0) + 1))
 
 
 def encode_index(n: int) -> str:
@@ -110,13 +110,13 @@ def parse_tile_path(path: str) -> TileRef:
 
 def tiles_for_size(size: int, level: int) -> tuple[int, int]:
     """(number of full tiles, width of the partial tile or 0) at `level` for a tree of `size` leaves."""
-    hashes_at_level = size // TILE_WIDTH**level
+    hashes_at_level = size >> (TILE_HEIGHT * level)
     return hashes_at_level // TILE_WIDTH, hashes_at_level % TILE_WIDTH
 
 
 def available(ref: TileRef, size: int) -> bool:
     """Whether the tile (or bundle) exists in the tree of `size` leaves: wholly inside the published tree."""
-    hashes_at_level = size // TILE_WIDTH ** (ref.level or 0)
+    hashes_at_level = size >> (TILE_HEIGHT * (ref.level or 0))
     return ref.index * TILE_WIDTH + ref.width <= hashes_at_level
 
 
