@@ -14,6 +14,7 @@ from sqlalchemy.engine import Connection
 
 from app.ledger.hashing import ChainVerifier, LedgerEntry, VerifyResult, seal
 from app.ledger.models import LedgerHead, Revocation, StoredStatus
+from app.transparency import store as tlog_store
 
 GENESIS_HEX = "0" * 64
 APPEND_ONLY_TRIGGERS = ("ledger_entries_no_update", "ledger_entries_no_delete", "evidence_index_no_update",
@@ -48,6 +49,7 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         prev_seq, prev_hash = e.seq, e.hash
     conn.exec_driver_sql("INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
                          "VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+    tlog_store.append_entries(conn, entries)  # the Merkle tree follows the ledger in the same transaction
     return entries
 
 
