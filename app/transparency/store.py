@@ -250,6 +250,6 @@ def read_bundle(conn: Connection, ref: TileRef, published_size: int) -> bytes | 
 
 def stored_tiles(conn: Connection) -> list[tuple[int, int, int]]:
     """(level, index, width) of every stored tile (tests and diagnostics)."""
-    rows: list[Any] = conn.execute(text("SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx"))\
-        .fetchall()
+    rows: Sequence[Any] = conn.execute(
+        text("SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx")).fetchall()
     return [(int(r[0]), int(r[1]), int(r[2]) // HASH_SIZE) for r in rows]
