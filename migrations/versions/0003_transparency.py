@@ -1,12 +1,11 @@
-"""Transparency log (SPEC §13): Merkle tiles, the tree size, signed checkpoints, cosignatures, witness state.
+"""Transparency log (SPEC §13): Merkle tiles, the tree size and the signed checkpoints.
 
 * ``tlog_tiles``: C2SP tlog-tiles hash tiles (height 8), one row per (level, index); ``hashes`` is the
   concatenation of up to 256 SHA-256 hashes. The rightmost tile of each level grows as leaves arrive; the
   database refuses to delete a tile, to change a full one, or to change the hashes already in a partial one.
 * ``tlog_state``: the number of leaves in the tree (it follows the ledger in the ledger's own transaction).
-* ``tlog_checkpoints``: every checkpoint the log signed (note text, log signature only); the size never shrinks.
-* ``tlog_cosignatures``: witness cosignature lines obtained for a checkpoint.
-* ``tlog_witnesses``: per configured witness, the size it last cosigned and its refusals.
+* ``tlog_checkpoints``: every checkpoint the log published, as served: the signed note with the witness
+  cosignatures obtained before it was stored; append-only, and its size never shrinks.
 
 Plain types only (BLOB/BYTEA through SQLAlchemy's LargeBinary); the guard triggers have a SQLite and a
 PostgreSQL spelling.
@@ -51,22 +50,6 @@ def upgrade() -> None:
         sa.Column("created_at", sa.Text, nullable=False),
         sa.Column("created_ms", sa.BigInteger, nullable=False),
     )
-    op.create_table(
-        "tlog_cosignatures",
-        sa.Column("size", sa.BigInteger, primary_key=True, autoincrement=False),
-        sa.Column("witness", sa.Text, primary_key=True),
-        sa.Column("line", sa.Text, nullable=False),
-        sa.Column("cosigned_at", sa.Text, nullable=False),
-    )
-    op.create_table(
-        "tlog_witnesses",
-        sa.Column("witness", sa.Text, primary_key=True),
-        sa.Column("size", sa.BigInteger, nullable=False, server_default="0"),
-        sa.Column("refusals", sa.BigInteger, nullable=False, server_default="0"),
-        sa.Column("last_error", sa.Text),
-        sa.Column("last_error_at", sa.Text),
-        sa.Column("last_ok_at", sa.Text),
-    )
     if op.get_bind().dialect.name == "postgresql":
         _postgres_guards()
     else:
@@ -88,7 +71,7 @@ def _sqlite_guards() -> None:
         CREATE TRIGGER tlog_state_never_shrinks BEFORE UPDATE ON tlog_state
         WHEN NEW.size < OLD.size
         BEGIN SELECT RAISE(ABORT, 'tlog_state: the tree never shrinks'); END""")
-    for table in ("tlog_checkpoints", "tlog_cosignatures"):
+    for table in ("tlog_checkpoints",):
         op.execute(f"""
             CREATE TRIGGER {table}_no_update BEFORE UPDATE ON {table}
             BEGIN SELECT RAISE(ABORT, '{table} is append-only: UPDATE refused'); END""")
@@ -126,7 +109,7 @@ def _postgres_guards() -> None:
     op.execute("""
         CREATE FUNCTION tlog_append_only() RETURNS trigger LANGUAGE plpgsql AS $$
         BEGIN RAISE EXCEPTION '% is append-only: % refused', TG_TABLE_NAME, TG_OP; END $$""")
-    for table in ("tlog_checkpoints", "tlog_cosignatures"):
+    for table in ("tlog_checkpoints",):
         op.execute(f"CREATE TRIGGER {table}_append_only BEFORE UPDATE OR DELETE ON {table} "
                    "FOR EACH ROW EXECUTE FUNCTION tlog_append_only()")
     op.execute("""
@@ -143,8 +126,7 @@ def _postgres_guards() -> None:
 
 def downgrade() -> None:
     if op.get_bind().dialect.name == "postgresql":
-        for table in ("tlog_checkpoints", "tlog_cosignatures"):
-            op.execute(f"DROP TRIGGER IF EXISTS {table}_append_only ON {table}")
+        op.execute("DROP TRIGGER IF EXISTS tlog_checkpoints_append_only ON tlog_checkpoints")
         op.execute("DROP TRIGGER IF EXISTS tlog_checkpoints_grow ON tlog_checkpoints")
         op.execute("DROP TRIGGER IF EXISTS tlog_state_guard ON tlog_state")
         op.execute("DROP TRIGGER IF EXISTS tlog_tiles_guard ON tlog_tiles")
@@ -152,8 +134,7 @@ def downgrade() -> None:
             op.execute(f"DROP FUNCTION IF EXISTS {fn}()")
     else:
         for name in ("tlog_tiles_no_delete", "tlog_tiles_extend_only", "tlog_state_never_shrinks",
-                     "tlog_checkpoints_no_update", "tlog_checkpoints_no_delete", "tlog_cosignatures_no_update",
-                     "tlog_cosignatures_no_delete", "tlog_checkpoints_grow"):
+                     "tlog_checkpoints_no_update", "tlog_checkpoints_no_delete", "tlog_checkpoints_grow"):
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
-    for table in ("tlog_witnesses", "tlog_cosignatures", "tlog_checkpoints", "tlog_state", "tlog_tiles"):
+    for table in ("tlog_checkpoints", "tlog_state", "tlog_tiles"):
         op.drop_table(table)
