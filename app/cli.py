@@ -362,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     _data_dir_arg(p)
     p.set_defaults(func=_extract.cmd_extract)
 
+    from app.transparency.cli import register as register_transparency  # witness serve|key, log verify
+    register_transparency(sub)
+
     p = sub.add_parser("demo", help="run the paper's cases A, B, C end to end on a temporary service")
     p.add_argument("--keep", action="store_true", help="keep the temporary data directory")
     p.add_argument("--data-dir", default=None,

@@ -19,6 +19,7 @@ from app.transparency.verify import (
     verify_consistency,
     verify_inclusion,
 )
+from tests.unit.transparency.naivetree import mth, path, subproof
 
 # The RFC 6962 reference leaves and tree heads used across Certificate Transparency implementations.
 LEAVES = [bytes.fromhex(h) for h in ("", "00", "10", "2021", "3031", "40414243", "5051525354555657",
@@ -70,47 +71,6 @@ CONSISTENCY = [
             h("6b47aaf29ee3c2af9af889bc1fb9254dabd31177f16232dd6aab035ca39bf6e4")]),
 ]
 SOME_HASH = h("abacaba000000000000000000000000000000000000000000060061e00123456")
-
-
-# ---------------------------------------------------------------------------------------- a naive tree (RFC text)
-
-def mth(leaves: list[bytes]) -> bytes:
-    """MTH(D[n]) exactly as RFC 9162 §2.1.1 defines it (k = the largest power of two below n)."""
-    n = len(leaves)
-    if n == 0:
-        return hashlib.sha256(b"").digest()
-    if n == 1:
-        return hashlib.sha256(b"\x00" + leaves[0]).digest()
-    k = 1
-    while k * 2 < n:
-        k *= 2
-    return hashlib.sha256(b"\x01" + mth(leaves[:k]) + mth(leaves[k:])).digest()
-
-
-def path(m: int, leaves: list[bytes]) -> list[bytes]:
-    """PATH(m, D[n]) of RFC 9162 §2.1.3.1."""
-    n = len(leaves)
-    if n == 1:
-        return []
-    k = 1
-    while k * 2 < n:
-        k *= 2
-    if m < k:
-        return path(m, leaves[:k]) + [mth(leaves[k:])]
-    return path(m - k, leaves[k:]) + [mth(leaves[:k])]
-
-
-def subproof(m: int, leaves: list[bytes], b: bool) -> list[bytes]:
-    """SUBPROOF(m, D[n], b) of RFC 9162 §2.1.4.1."""
-    n = len(leaves)
-    if m == n:
-        return [] if b else [mth(leaves)]
-    k = 1
-    while k * 2 < n:
-        k *= 2
-    if m <= k:
-        return subproof(m, leaves[:k], b) + [mth(leaves[k:])]
-    return subproof(m - k, leaves[k:], False) + [mth(leaves[:k])]
 
 
 def data(n: int) -> list[bytes]:
