@@ -23,6 +23,9 @@ class Settings(BaseSettings):
     status_ttl_s: int = Field(default=60, ge=1)
     max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024)
     worker_poll_s: float = Field(default=0.02, gt=0)
+    log_origin: str | None = Field(default=None, description="Checkpoint origin and log key name (SPEC §13).")
+    checkpoint_interval_ms: int = Field(default=500, ge=1, description="Least time between two checkpoints.")
+    witnesses: str = Field(default="", description="Witnesses as 'URL VKEY' pairs separated by ';'.")
 
     @property
     def database_url(self) -> str:

@@ -118,6 +118,11 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
 
         app.state.status_reader = StatusReader(app.state.read_engine)
         extras.append(app.state.status_reader)
+        from app.transparency.service import TransparencyLog  # the Merkle log: key, checkpointer, witnesses
+
+        app.state.tlog = TransparencyLog.from_settings(settings, app.state.engine, app.state.read_engine,
+                                                       metrics.registry).start()
+        extras.append(app.state.tlog)
         if run_worker:  # ledger hook (issue 3): the policy worker (a lease keeps one active per database)
             from app.policy.worker import PolicyWorker
 
@@ -141,6 +146,9 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> 
     for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
               ledger.router):
         app.include_router(r)
+    from app.api.routes import log as log_routes  # transparency log read API (public)
+
+    app.include_router(log_routes.router)
     app.add_middleware(RequestMetrics, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app
