@@ -364,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from app.transparency.cli import register as register_transparency  # witness serve|key, log verify
     register_transparency(sub)
+    from app.transparency.logcli import register as register_log_key  # log key
+    register_log_key(sub)
 
     p = sub.add_parser("demo", help="run the paper's cases A, B, C end to end on a temporary service")
     p.add_argument("--keep", action="store_true", help="keep the temporary data directory")
