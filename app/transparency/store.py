@@ -8,7 +8,7 @@ Storage is C2SP tlog-tiles (height 8): level-0 tiles hold leaf hashes, a level-L
 level-(L-1) tiles. Appending touches only the rightmost tile of each level (read, extend, write back), so the
 cost per entry is one leaf hash plus, every 256 entries, one tile root; nothing is ever recomputed from scratch.
 Node hashes between tile levels are rebuilt from one tile (at most 255 hashes), which keeps proofs to a few
-tile reads at any size. SQLAlchemy Core `text()` with named parameters only, so PostgreSQL can share it.
+tile reads at any size. Plain SQL with the driver's own paramstyle (no SQLite-only syntax), so PostgreSQL can share it.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from sqlalchemy import text
 from sqlalchemy.engine import Connection
 
 from app.ledger.hashing import LedgerEntry, entry_bytes
@@ -29,14 +28,27 @@ from app.transparency.tiles import HASH_SIZE, TILE_HEIGHT, TILE_WIDTH, TileRef, 
 FULL_TILE_BYTES = TILE_WIDTH * HASH_SIZE
 _CATCH_UP_CHUNK = 5000
 
-_SIZE = text("SELECT size FROM tlog_state WHERE id = 1")
-_SET_SIZE = text("UPDATE tlog_state SET size = :size WHERE id = 1")
-_TILE = text("SELECT hashes FROM tlog_tiles WHERE level = :level AND idx = :idx")
-_UPSERT = text("INSERT INTO tlog_tiles (level, idx, hashes) VALUES (:level, :idx, :hashes) "
-               "ON CONFLICT (level, idx) DO UPDATE SET hashes = excluded.hashes")
-_LEDGER_RANGE = text("SELECT seq, kind, certificate_id, body, recorded_at FROM ledger_entries "
-                     "WHERE seq > :after AND seq <= :upto ORDER BY seq")
-_LEDGER_HEAD = text("SELECT MAX(seq) FROM ledger_entries")
+_SIZE = "SELECT size FROM tlog_state WHERE id = 1"
+_SET_SIZE = "UPDATE tlog_state SET size = ? WHERE id = 1"
+_TILE = "SELECT hashes FROM tlog_tiles WHERE level = ? AND idx = ?"
+_UPSERT = ("INSERT INTO tlog_tiles (level, idx, hashes) VALUES (?, ?, ?) "
+           "ON CONFLICT (level, idx) DO UPDATE SET hashes = excluded.hashes")
+_LEDGER_RANGE = ("SELECT seq, kind, certificate_id, body, recorded_at FROM ledger_entries "
+                 "WHERE seq > ? AND seq <= ? ORDER BY seq")
+_LEDGER_HEAD = "SELECT MAX(seq) FROM ledger_entries"
+
+
+def _sql(conn: Connection, sql: str) -> str:
+    """`sql` (written with ? placeholders) in the driver's own paramstyle.
+
+    Statements go straight to the driver (SQLAlchemy's text() costs ~0.2 ms each here, a proof makes four);
+    psycopg and other format-style drivers get %s.
+    """
+    return sql if conn.dialect.paramstyle == "qmark" else sql.replace("?", "%s")
+
+
+def _run(conn: Connection, sql: str, params: Any = ()) -> Any:
+    return conn.exec_driver_sql(_sql(conn, sql), params)
 
 
 class TreeError(RuntimeError):
@@ -45,7 +57,7 @@ class TreeError(RuntimeError):
 
 def tree_size(conn: Connection) -> int:
     """Number of leaves in the stored tree."""
-    return int(conn.execute(_SIZE).scalar_one())
+    return int(_run(conn, _SIZE).scalar_one())
 
 
 def leaf_data(seq: int, kind: str, certificate_id: str | None, body_text: str, recorded_at: str) -> bytes:
@@ -75,10 +87,10 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
     """Append ledger entries the tree does not cover yet (up to leaf count `upto`, default the whole ledger)."""
     size = tree_size(conn)
     if upto is None:
-        upto = int(conn.execute(_LEDGER_HEAD).scalar() or 0)
+        upto = int(_run(conn, _LEDGER_HEAD).scalar() or 0)
     while size < upto:
         stop = min(upto, size + _CATCH_UP_CHUNK)
-        rows = conn.execute(_LEDGER_RANGE, {"after": size, "upto": stop}).fetchall()
+        rows = _run(conn, _LEDGER_RANGE, (size, stop)).fetchall()
         if len(rows) != stop - size or (rows and rows[0][0] != size + 1):
             raise TreeError(f"ledger entries {size + 1}..{stop} are not all present")
         append_leaf_hashes(conn, size, [merkle.leaf_hash(leaf_data(*r)) for r in rows])
@@ -98,7 +110,7 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes]) -> 
         idx, width = divmod(hashes_at_level, TILE_WIDTH)
         data = b""
         if width:
-            row = conn.execute(_TILE, {"level": level, "idx": idx}).fetchone()
+            row = _run(conn, _TILE, (level, idx)).fetchone()
             data = bytes(row[0]) if row is not None else b""
             if len(data) < width * HASH_SIZE:
                 raise TreeError(f"tile {level}/{idx} holds {len(data) // HASH_SIZE} hashes, expected {width}")
@@ -125,28 +137,29 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes]) -> 
     for level, (idx, buf) in enumerate(bufs):
         if buf:
             dirty[(level, idx)] = bytes(buf)
-    conn.execute(_UPSERT, [{"level": lv, "idx": i, "hashes": b} for (lv, i), b in sorted(dirty.items())])
+    _run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
-    conn.execute(_SET_SIZE, {"size": new_size})
+    _run(conn, _SET_SIZE, (new_size,))
     return new_size
 
 
 class _TileCache:
-    """Full tiles never change: keep recently used ones in memory, per database."""
+    """Full tiles never change: keep recently used ones in memory, per database, with the hash levels between
+    tile levels (levels[r] = the tile's subtree hashes r levels up; levels[0] is the tile itself)."""
 
     def __init__(self, size: int = 4096) -> None:
         self.size = size
-        self._d: OrderedDict[tuple[str, int, int], bytes] = OrderedDict()
+        self._d: OrderedDict[tuple[str, int, int], list[bytes]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key: tuple[str, int, int]) -> bytes | None:
+    def get(self, key: tuple[str, int, int]) -> list[bytes] | None:
         with self._lock:
             v = self._d.get(key)
             if v is not None:
                 self._d.move_to_end(key)
             return v
 
-    def put(self, key: tuple[str, int, int], value: bytes) -> None:
+    def put(self, key: tuple[str, int, int], value: list[bytes]) -> None:
         with self._lock:
             self._d[key] = value
             self._d.move_to_end(key)
@@ -155,6 +168,17 @@ class _TileCache:
 
 
 _FULL_TILES = _TileCache()
+
+
+def tile_levels(data: bytes) -> list[bytes]:
+    """All hash levels of a full tile: 256, 128, ..., 1 hashes (255 node hashes, computed once per tile)."""
+    levels = [data]
+    cur = data
+    while len(cur) > HASH_SIZE:
+        cur = b"".join(merkle.node_hash(cur[i:i + HASH_SIZE], cur[i + HASH_SIZE:i + 2 * HASH_SIZE])
+                       for i in range(0, len(cur), 2 * HASH_SIZE))
+        levels.append(cur)
+    return levels
 
 
 class TileSource:
@@ -173,14 +197,21 @@ class TileSource:
         got = self._tiles.get(key)
         if got is not None:
             return got
-        got = _FULL_TILES.get((self._db, level, idx))
-        if got is None:
-            row = self.conn.execute(_TILE, {"level": level, "idx": idx}).fetchone()
+        levels = _FULL_TILES.get((self._db, level, idx))
+        if levels is not None:
+            got = levels[0]
+        else:
+            row = _run(self.conn, _TILE, (level, idx)).fetchone()
             got = bytes(row[0]) if row is not None else b""
-            if len(got) == FULL_TILE_BYTES:
-                _FULL_TILES.put((self._db, level, idx), got)
         self._tiles[key] = got
         return got
+
+    def _levels(self, level: int, idx: int) -> list[bytes]:
+        levels = _FULL_TILES.get((self._db, level, idx))
+        if levels is None:
+            levels = tile_levels(self.tile(level, idx))
+            _FULL_TILES.put((self._db, level, idx), levels)
+        return levels
 
     def node(self, level: int, index: int) -> bytes:
         if (index + 1) << level > self.size:
@@ -189,14 +220,20 @@ class TileSource:
         if got is not None:
             return got
         tile_level, r = divmod(level, TILE_HEIGHT)
+        tile_idx, off = divmod(index << r, TILE_WIDTH)
+        data = self.tile(tile_level, tile_idx)
+        lo, hi = off * HASH_SIZE, (off + (1 << r)) * HASH_SIZE
+        if len(data) < hi:
+            raise TreeError(f"tile {tile_level}/{tile_idx} is missing hashes {off}..{off + (1 << r) - 1}")
+        # The levels between two tile levels are rebuilt from the tile's hashes: for a full tile once, then
+        # cached (it never changes); for the partial rightmost tile, just the subtree asked for.
         if r == 0:
-            tile_idx, off = divmod(index, TILE_WIDTH)
-            data = self.tile(tile_level, tile_idx)
-            got = data[off * HASH_SIZE:(off + 1) * HASH_SIZE]
-            if len(got) != HASH_SIZE:
-                raise TreeError(f"tile {tile_level}/{tile_idx} is missing hash {off}")
+            got = data[lo:hi]
+        elif len(data) == FULL_TILE_BYTES:
+            at = (off >> r) * HASH_SIZE
+            got = self._levels(tile_level, tile_idx)[r][at:at + HASH_SIZE]
         else:
-            got = merkle.node_hash(self.node(level - 1, 2 * index), self.node(level - 1, 2 * index + 1))
+            got = merkle.hash_level([data[i:i + HASH_SIZE] for i in range(lo, hi, HASH_SIZE)])
         self._nodes[(level, index)] = got
         return got
 
@@ -234,7 +271,7 @@ def read_tile(conn: Connection, ref: TileRef, published_size: int) -> bytes | No
 
 def iter_leaf_data(conn: Connection, first_index: int, count: int) -> Iterator[bytes]:
     """Leaf data of leaves first_index .. first_index + count - 1, read from the ledger."""
-    for r in conn.execute(_LEDGER_RANGE, {"after": first_index, "upto": first_index + count}):
+    for r in _run(conn, _LEDGER_RANGE, (first_index, first_index + count)):
         yield leaf_data(*r)
 
 
@@ -250,6 +287,5 @@ def read_bundle(conn: Connection, ref: TileRef, published_size: int) -> bytes | 
 
 def stored_tiles(conn: Connection) -> list[tuple[int, int, int]]:
     """(level, index, width) of every stored tile (tests and diagnostics)."""
-    rows: Sequence[Any] = conn.execute(
-        text("SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx")).fetchall()
+    rows: Sequence[Any] = _run(conn, "SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx").fetchall()
     return [(int(r[0]), int(r[1]), int(r[2]) // HASH_SIZE) for r in rows]
