@@ -14,10 +14,12 @@ tile reads at any size. Plain SQL with the driver's own paramstyle (no SQLite-on
 from __future__ import annotations
 
 import threading
+import weakref
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from typing import Any
 
+from sqlalchemy import event
 from sqlalchemy.engine import Connection
 
 from app.ledger.hashing import LedgerEntry, entry_bytes
@@ -73,14 +75,16 @@ def append_entries(conn: Connection, entries: Sequence[LedgerEntry]) -> None:
     if not entries:
         return
     first_index = entries[0].seq - 1
-    size = tree_size(conn)
-    if size < first_index:
-        size = catch_up(conn, first_index)
-    if size != first_index:
-        raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
     hashes = [merkle.leaf_hash(entry_bytes(e.seq, e.kind, e.certificate_id, e.body_text, e.recorded_at))
               for e in entries]
-    append_leaf_hashes(conn, size, hashes)
+    edge = _EDGES.get(conn, first_index)
+    if edge is None:
+        size = tree_size(conn)
+        if size < first_index:
+            size = catch_up(conn, first_index)
+        if size != first_index:
+            raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
+    append_leaf_hashes(conn, first_index, hashes, edge=edge)
 
 
 def catch_up(conn: Connection, upto: int | None = None) -> int:
@@ -98,11 +102,11 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
     return size
 
 
-def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes]) -> int:
-    """Extend a tree of `size` leaves by these leaf hashes: update the rightmost tile of each level; new size."""
-    if not hashes:
-        return size
-    bufs: list[tuple[int, bytearray]] = []  # per level: (tile index, hashes so far)
+Edge = list[tuple[int, bytes]]  # per level from 0: (index of the rightmost tile, its hashes so far)
+
+
+def _load_edge(conn: Connection, size: int) -> Edge:
+    edge: Edge = []
     for level in range(0, 64):
         hashes_at_level = size >> (TILE_HEIGHT * level)
         if level and hashes_at_level == 0:
@@ -115,32 +119,93 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes]) -> 
             if len(data) < width * HASH_SIZE:
                 raise TreeError(f"tile {level}/{idx} holds {len(data) // HASH_SIZE} hashes, expected {width}")
             data = data[:width * HASH_SIZE]
-        bufs.append((idx, bytearray(data)))
+        edge.append((idx, data))
+    return edge
+
+
+def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, edge: Edge | None = None) -> int:
+    """Extend a tree of `size` leaves by these leaf hashes: update the rightmost tile of each level; new size.
+
+    `edge` is the rightmost tile of each level if the caller knows it (the per-process cache); else it is read.
+    """
+    if not hashes:
+        return size
+    tiles = list(edge) if edge is not None else _load_edge(conn, size)
     dirty: dict[tuple[int, int], bytes] = {}
-
-    def push(level: int, h: bytes) -> None:
-        while True:
-            if level == len(bufs):
-                bufs.append((0, bytearray()))
-            idx, buf = bufs[level]
-            buf += h
-            if len(buf) < FULL_TILE_BYTES:
-                return
-            full = bytes(buf)
+    carry = b"".join(hashes)
+    level = 0
+    while carry:
+        if level == len(tiles):
+            tiles.append((0, b""))
+        idx, data = tiles[level]
+        data += carry
+        carry = b""
+        # Every full tile hands its root to the level above; what is left is the new rightmost tile.
+        while len(data) >= FULL_TILE_BYTES:
+            full, data = data[:FULL_TILE_BYTES], data[FULL_TILE_BYTES:]
             dirty[(level, idx)] = full
-            bufs[level] = (idx + 1, bytearray())
-            h = merkle.hash_level([full[i:i + HASH_SIZE] for i in range(0, FULL_TILE_BYTES, HASH_SIZE)])
-            level += 1
-
-    for h in hashes:
-        push(0, h)
-    for level, (idx, buf) in enumerate(bufs):
-        if buf:
-            dirty[(level, idx)] = bytes(buf)
+            idx += 1
+            carry += merkle.hash_level([full[i:i + HASH_SIZE] for i in range(0, FULL_TILE_BYTES, HASH_SIZE)])
+        if data:
+            dirty[(level, idx)] = data
+        tiles[level] = (idx, data)
+        level += 1
     _run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
     _run(conn, _SET_SIZE, (new_size,))
+    _EDGES.stage(conn, new_size, tiles)
     return new_size
+
+
+class _EdgeCache:
+    """The rightmost tile of each level, per database, as of the last *committed* append of this process.
+
+    It spares each append the reads of those tiles. It is staged in the transaction and published only when
+    that transaction commits (SQLAlchemy's commit event), so a rolled-back append never leaves a wrong edge;
+    it is used only when the ledger's size before an append equals its size, so appends by other processes
+    make it miss rather than lie.
+    """
+
+    def __init__(self) -> None:
+        self._d: dict[str, tuple[int, Edge]] = {}
+        self._lock = threading.Lock()
+        self._engines: weakref.WeakSet[Any] = weakref.WeakSet()
+
+    def get(self, conn: Connection, size: int) -> Edge | None:
+        with self._lock:
+            got = self._d.get(str(conn.engine.url))
+        return got[1] if got is not None and got[0] == size else None
+
+    def stage(self, conn: Connection, size: int, edge: Edge) -> None:
+        engine = conn.engine
+        with self._lock:
+            if engine not in self._engines:
+                self._engines.add(engine)
+                event.listen(engine, "begin", self._begun)
+                event.listen(engine, "commit", self._committed)
+                event.listen(engine, "rollback", self._rolled_back)
+        conn.info["tlog_edge"] = (size, edge)
+
+    def _begun(self, conn: Connection) -> None:
+        conn.info.pop("tlog_edge", None)  # nothing staged by an earlier, abandoned transaction survives
+
+    def _committed(self, conn: Connection) -> None:
+        staged = conn.info.pop("tlog_edge", None)
+        if staged is not None:
+            with self._lock:
+                self._d[str(conn.engine.url)] = staged
+
+    def _rolled_back(self, conn: Connection) -> None:
+        conn.info.pop("tlog_edge", None)
+        with self._lock:
+            self._d.pop(str(conn.engine.url), None)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
+
+
+_EDGES = _EdgeCache()
 
 
 class _TileCache:

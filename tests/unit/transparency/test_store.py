@@ -149,3 +149,26 @@ def test_a_tree_ahead_of_the_ledger_is_an_error(engine: Engine) -> None:
     with engine.begin() as conn, pytest.raises((store.TreeError, IntegrityError)):
         store.append_leaf_hashes(conn, 2, [bytes(32)])
         repository.append(conn, [("evidence", "c-1", "{}")], "2026-12-16T12:00:00.000000Z")
+
+
+def test_an_append_by_another_engine_is_seen_by_the_next_append(engine: Engine, tmp_path: Path) -> None:
+    # Two processes on one database: each append must build on the other's tiles, not on a remembered edge.
+    other = make_engine(f"sqlite:///{tmp_path / 'v.db'}")
+    _append(engine, 100)
+    _append(other, 200, start=100)
+    _append(engine, 50, start=300)
+    mem = _memory(engine)
+    with engine.connect() as conn:
+        assert store.root_hash(conn, 350) == merkle.root(mem, 350)
+
+
+def test_a_rolled_back_append_does_not_poison_the_next_one(engine: Engine) -> None:
+    _append(engine, 10)
+    with pytest.raises(RuntimeError, match="boom"):
+        with engine.begin() as conn:
+            repository.append(conn, [("evidence", "c-1", canonical_body({"x": 1}))], "2026-12-16T12:00:00.000000Z")
+            raise RuntimeError("boom")
+    _append(engine, 1, start=99)  # same seq, other content
+    mem = _memory(engine)
+    with engine.connect() as conn:
+        assert store.root_hash(conn, 11) == merkle.root(mem, 11)
