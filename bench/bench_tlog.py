@@ -207,7 +207,7 @@ def time_proofs(engine: Any, size: int, n: int, cold: bool) -> list[float]:
     with engine.connect() as conn:
         for _ in range(n):
             if cold:
-                store._FULL_TILES = store._TileCache()  # noqa: SLF001 - benchmark: measure reads from disk
+                store.clear_caches()  # measure reads from the database, not memory
             idx = rng.randrange(size)
             t0 = time.perf_counter()
             proof = store.inclusion_proof(conn, idx, size)

@@ -30,8 +30,7 @@ from app.transparency.tiles import HASH_SIZE, TILE_HEIGHT, TILE_WIDTH, TileRef, 
 FULL_TILE_BYTES = TILE_WIDTH * HASH_SIZE
 _CATCH_UP_CHUNK = 5000
 
-_SIZE = "SELECT size FROM tlog_state WHERE id = 1"
-_SET_SIZE = "UPDATE tlog_state SET size = ? WHERE id = 1"
+_SIZE = "SELECT idx, length(hashes) FROM tlog_tiles WHERE level = 0 ORDER BY idx DESC LIMIT 1"
 _TILE = "SELECT hashes FROM tlog_tiles WHERE level = ? AND idx = ?"
 _UPSERT = ("INSERT INTO tlog_tiles (level, idx, hashes) VALUES (?, ?, ?) "
            "ON CONFLICT (level, idx) DO UPDATE SET hashes = excluded.hashes")
@@ -58,8 +57,9 @@ class TreeError(RuntimeError):
 
 
 def tree_size(conn: Connection) -> int:
-    """Number of leaves in the stored tree."""
-    return int(_run(conn, _SIZE).scalar_one())
+    """Number of leaves in the stored tree (read off the rightmost level-0 tile: no counter row to rewrite)."""
+    row = _run(conn, _SIZE).fetchone()
+    return 0 if row is None else int(row[0]) * TILE_WIDTH + int(row[1]) // HASH_SIZE
 
 
 def leaf_data(seq: int, kind: str, certificate_id: str | None, body_text: str, recorded_at: str) -> bytes:
@@ -152,7 +152,6 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, 
         level += 1
     _run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
-    _run(conn, _SET_SIZE, (new_size,))
     _EDGES.stage(conn, new_size, tiles)
     return new_size
 
@@ -208,6 +207,12 @@ class _EdgeCache:
 _EDGES = _EdgeCache()
 
 
+def clear_caches() -> None:
+    """Forget every remembered tile and edge (after the database was changed behind this process's back)."""
+    _EDGES.clear()
+    _FULL_TILES.clear()
+
+
 class _TileCache:
     """Full tiles never change: keep recently used ones in memory, per database, with the hash levels between
     tile levels (levels[r] = the tile's subtree hashes r levels up; levels[0] is the tile itself)."""
@@ -223,6 +228,10 @@ class _TileCache:
             if v is not None:
                 self._d.move_to_end(key)
             return v
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
 
     def put(self, key: tuple[str, int, int], value: list[bytes]) -> None:
         with self._lock:

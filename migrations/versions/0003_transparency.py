@@ -1,9 +1,8 @@
-"""Transparency log (SPEC §13): Merkle tiles, the tree size and the signed checkpoints.
+"""Transparency log (SPEC §13): Merkle tiles and the signed checkpoints.
 
 * ``tlog_tiles``: C2SP tlog-tiles hash tiles (height 8), one row per (level, index); ``hashes`` is the
   concatenation of up to 256 SHA-256 hashes. The rightmost tile of each level grows as leaves arrive; the
   database refuses to delete a tile, to change a full one, or to change the hashes already in a partial one.
-* ``tlog_state``: the number of leaves in the tree (it follows the ledger in the ledger's own transaction).
 * ``tlog_checkpoints``: every checkpoint the log published, as served: the signed note with the witness
   cosignatures obtained before it was stored; append-only, and its size never shrinks.
 
@@ -35,13 +34,6 @@ def upgrade() -> None:
         sa.Column("hashes", sa.LargeBinary, nullable=False),
     )
     op.create_table(
-        "tlog_state",
-        sa.Column("id", sa.Integer, primary_key=True, autoincrement=False),
-        sa.Column("size", sa.BigInteger, nullable=False),
-        sa.CheckConstraint("id = 1", name="tlog_state_single_row"),
-    )
-    op.execute("INSERT INTO tlog_state (id, size) VALUES (1, 0)")
-    op.create_table(
         "tlog_checkpoints",
         sa.Column("size", sa.BigInteger, primary_key=True, autoincrement=False),
         sa.Column("root_hash", sa.LargeBinary, nullable=False),
@@ -67,10 +59,6 @@ def _sqlite_guards() -> None:
           OR length(NEW.hashes) < length(OLD.hashes)
           OR substr(NEW.hashes, 1, length(OLD.hashes)) IS NOT OLD.hashes
         BEGIN SELECT RAISE(ABORT, 'tlog_tiles: a tile may only grow'); END""")
-    op.execute("""
-        CREATE TRIGGER tlog_state_never_shrinks BEFORE UPDATE ON tlog_state
-        WHEN NEW.size < OLD.size
-        BEGIN SELECT RAISE(ABORT, 'tlog_state: the tree never shrinks'); END""")
     for table in ("tlog_checkpoints",):
         op.execute(f"""
             CREATE TRIGGER {table}_no_update BEFORE UPDATE ON {table}
@@ -99,14 +87,6 @@ def _postgres_guards() -> None:
     op.execute("CREATE TRIGGER tlog_tiles_guard BEFORE UPDATE OR DELETE ON tlog_tiles "
                "FOR EACH ROW EXECUTE FUNCTION tlog_tiles_guard()")
     op.execute("""
-        CREATE FUNCTION tlog_state_guard() RETURNS trigger LANGUAGE plpgsql AS $$
-        BEGIN
-          IF NEW.size < OLD.size THEN RAISE EXCEPTION 'tlog_state: the tree never shrinks'; END IF;
-          RETURN NEW;
-        END $$""")
-    op.execute("CREATE TRIGGER tlog_state_guard BEFORE UPDATE ON tlog_state "
-               "FOR EACH ROW EXECUTE FUNCTION tlog_state_guard()")
-    op.execute("""
         CREATE FUNCTION tlog_append_only() RETURNS trigger LANGUAGE plpgsql AS $$
         BEGIN RAISE EXCEPTION '% is append-only: % refused', TG_TABLE_NAME, TG_OP; END $$""")
     for table in ("tlog_checkpoints",):
@@ -128,13 +108,12 @@ def downgrade() -> None:
     if op.get_bind().dialect.name == "postgresql":
         op.execute("DROP TRIGGER IF EXISTS tlog_checkpoints_append_only ON tlog_checkpoints")
         op.execute("DROP TRIGGER IF EXISTS tlog_checkpoints_grow ON tlog_checkpoints")
-        op.execute("DROP TRIGGER IF EXISTS tlog_state_guard ON tlog_state")
         op.execute("DROP TRIGGER IF EXISTS tlog_tiles_guard ON tlog_tiles")
-        for fn in ("tlog_checkpoints_grow", "tlog_append_only", "tlog_state_guard", "tlog_tiles_guard"):
+        for fn in ("tlog_checkpoints_grow", "tlog_append_only", "tlog_tiles_guard"):
             op.execute(f"DROP FUNCTION IF EXISTS {fn}()")
     else:
-        for name in ("tlog_tiles_no_delete", "tlog_tiles_extend_only", "tlog_state_never_shrinks",
+        for name in ("tlog_tiles_no_delete", "tlog_tiles_extend_only",
                      "tlog_checkpoints_no_update", "tlog_checkpoints_no_delete", "tlog_checkpoints_grow"):
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
-    for table in ("tlog_checkpoints", "tlog_state", "tlog_tiles"):
+    for table in ("tlog_checkpoints", "tlog_tiles"):
         op.drop_table(table)

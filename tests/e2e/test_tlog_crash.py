@@ -55,7 +55,9 @@ def _wait_port(port: int, proc: subprocess.Popen[bytes]) -> None:
 def _db_state(db: Path) -> tuple[int, int, list[tuple[int, bytes]]]:
     with sqlite3.connect(db) as c:
         head = c.execute("SELECT COALESCE(MAX(seq), 0) FROM ledger_entries").fetchone()[0]
-        size = c.execute("SELECT size FROM tlog_state").fetchone()[0]
+        idx, width = c.execute("SELECT idx, length(hashes) / 32 FROM tlog_tiles WHERE level = 0 "
+                               "ORDER BY idx DESC LIMIT 1").fetchone()
+        size = idx * 256 + width
         cps = c.execute("SELECT size, root_hash FROM tlog_checkpoints ORDER BY size").fetchall()
     return head, size, cps
 

@@ -89,8 +89,8 @@ def test_a_tree_smaller_than_the_last_checkpoint_is_reported_not_signed(engines:
     _append(engines[0], 5)
     cp.publish_if_due()
     raw = sqlite3.connect(tmp_path / "v.db")
-    raw.execute("DROP TRIGGER tlog_state_never_shrinks")
-    raw.execute("UPDATE tlog_state SET size = 4")
+    raw.execute("DROP TRIGGER tlog_tiles_extend_only")
+    raw.execute("UPDATE tlog_tiles SET hashes = substr(hashes, 1, 128) WHERE level = 0 AND idx = 0")
     raw.commit()
     raw.close()
     clock.t += 1

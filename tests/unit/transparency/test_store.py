@@ -122,19 +122,18 @@ def test_the_database_refuses_rewriting_tiles(engine: Engine, tmp_path: Path) ->
         raw.execute("UPDATE tlog_tiles SET hashes = zeroblob(160) WHERE level = 0 AND idx = 1")
     with pytest.raises(sqlite3.IntegrityError, match="append-only"):
         raw.execute("DELETE FROM tlog_tiles")
-    with pytest.raises(sqlite3.IntegrityError, match="never shrinks"):
-        raw.execute("UPDATE tlog_state SET size = 1")
+    with pytest.raises(sqlite3.IntegrityError, match="may only grow"):
+        raw.execute("UPDATE tlog_tiles SET hashes = substr(hashes, 1, 32) WHERE level = 0 AND idx = 1")
     raw.close()
 
 
 def test_a_ledger_from_before_the_tree_is_caught_up(engine: Engine, tmp_path: Path) -> None:
     _append(engine, 10)
+    store.clear_caches()
     # Simulate a database whose entries were appended before migration 0003 (tree empty, ledger not).
     raw = sqlite3.connect(tmp_path / "v.db")
-    raw.execute("DROP TRIGGER tlog_state_never_shrinks")
     raw.execute("DROP TRIGGER tlog_tiles_no_delete")
     raw.execute("DELETE FROM tlog_tiles")
-    raw.execute("UPDATE tlog_state SET size = 0")
     raw.commit()
     raw.close()
     _append(engine, 5, start=10)
