@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,13 +61,16 @@ class TransparencyLog:
                    interval_ms=settings.checkpoint_interval_ms, witnesses=settings.witnesses,
                    metrics_registry=metrics_registry)
 
-    def start(self) -> TransparencyLog:
-        """Catch the tree up with the ledger (databases from before the tree), then start checkpointing."""
-        from app.ledger.service import on_ledger_append
+    def start(self, on_append: Callable[[Callable[[], None]], Callable[[], None]] | None = None) -> TransparencyLog:
+        """Catch the tree up with the ledger (databases from before the tree), then start checkpointing.
 
+        `on_append` registers a wake-up after each committed append (`Ledger.on_append`), so a checkpoint
+        follows new entries as soon as the interval allows; without it the checkpointer polls every interval.
+        """
         with self.engine.connect() as conn, conn.begin():
             store.catch_up(conn)
-        self._unlisten = on_ledger_append(self.checkpointer.wake)
+        if on_append is not None:
+            self._unlisten = on_append(self.checkpointer.wake)
         self.checkpointer.start()
         return self
 
