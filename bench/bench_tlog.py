@@ -49,7 +49,7 @@ import sys
 import app.transparency.store as store
 import app.transparency.service as service
 store.append_entries = lambda conn, entries: None
-service.TransparencyLog.start = lambda self: self
+service.TransparencyLog.start = lambda self, *args: self
 from app.cli import main
 sys.exit(main(sys.argv[1:]))
 """
@@ -59,16 +59,14 @@ sys.exit(main(sys.argv[1:]))
 
 
 def service_ingest(tmp: Path, batches: int, with_tree: bool) -> float:
-    """Tuples/s through the ledger service in-process (validation, hashing, storage, commit), tree on or off."""
-    from sqlmodel import Session
-
-    from app import admission, jsonio
-    from app.api.routes.common import gate_options
-    from app.api.schemas import AdmissionRequest
+    """Tuples/s through the ledger in-process (validation, hashing, storage, commit), tree on or off."""
+    from app import jsonio
+    from app.certificates.schemas import AdmissionRequest
+    from app.certificates.service import Lifecycle
     from app.certs.keys import KeyStore
     from app.config import Settings
     from app.db import make_engine, upgrade
-    from app.ledger import service
+    from app.ledger.core import Ledger
     from app.transparency import store
     from app.transparency.service import TransparencyLog
 
@@ -78,22 +76,21 @@ def service_ingest(tmp: Path, batches: int, with_tree: bool) -> float:
     w, r = make_engine(settings.database_url), make_engine(settings.database_url, begin="DEFERRED")
     ks = KeyStore(tmp)
     ks.ensure()
-    with Session(w) as s:
-        ans = admission.admit(s, ks, AdmissionRequest.model_validate(mission("svc")), max_jobs=10,
-                              opts=gate_options(settings), ca_name="bench")
-    cert = jsonio.loads(jsonio.dumps(ans.body))["certificate"]
+    ledger = Ledger(w, r)
+    out = Lifecycle(w, r, ks, ledger, settings).admit(AdmissionRequest.model_validate(mission("svc")))
+    cert = jsonio.loads(jsonio.dumps(out.document))["certificate"]
     payloads = [jsonio.loads(body([timing_tuple(cert, b * BATCH + j, 5) for j in range(BATCH)]))
                 for b in range(batches)]
     real_append = store.append_entries
     tlog = None
     if with_tree:
-        tlog = TransparencyLog.from_settings(settings, w, r).start()
+        tlog = TransparencyLog.from_settings(settings, w, r).start(ledger.on_append)
     else:
         store.append_entries = lambda conn, entries: None  # type: ignore[assignment]
     try:
         t0 = time.perf_counter()
         for p in payloads:
-            service.post_evidence(w, r, cert["id"], "robot", "svc", p)
+            ledger.post_evidence(cert["id"], "robot", "svc", p)
         dt = time.perf_counter() - t0
     finally:
         store.append_entries = real_append  # type: ignore[assignment]
