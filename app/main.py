@@ -127,7 +127,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
                                                        metrics.registry).start(app.state.ledger.on_append)
         extras.append(app.state.tlog)
         app.state.lifecycle = Lifecycle(app.state.engine, app.state.read_engine, keystore, app.state.ledger,
-                                        settings, clock=clock)
+                                        settings, clock=clock, log_proofs=app.state.tlog.proofs)
         if run_worker:  # the policy worker (a lease keeps one active per database)
             app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
                                             listeners=app.state.ledger.listeners).start()

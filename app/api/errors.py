@@ -16,6 +16,7 @@ from app import errors
 from app.api.responses import JSONResponse
 from app.certs.keys import KeyStoreError
 from app.extract import ExtractError
+from app.transparency.logkey import LogKeyError
 
 log = logging.getLogger("veriros.api")
 
@@ -39,6 +40,7 @@ STATUS: dict[type[errors.VerirosError], int] = {
     ExtractError: 422,
     # The key store's messages name server paths: a client learns only that it broke (error id, server log).
     KeyStoreError: 500,
+    LogKeyError: 500,                       # the same for the transparency log's key file
 }
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 # ---- responses (documentation models; routes write JSON themselves so numbers stay exact) ----
 
@@ -40,11 +40,22 @@ class HintOut(BaseModel):
     heuristic: str | None = None
 
 
+class LogProofOut(BaseModel):
+    """Inclusion of one ledger entry in a signed transparency-log checkpoint (SPEC §13)."""
+
+    checkpoint: str = Field(description="C2SP signed note: the checkpoint with the log's signature and cosignatures")
+    entry_seq: int = Field(description="ledger seq of the entry (leaf index entry_seq - 1)")
+    inclusion: list[str] = Field(description="RFC 9162 inclusion proof, base64 hashes from leaf to root")
+    entry: str = Field(description="the entry's RFC 8785 text: the leaf data the proof is for")
+
+
 class CertificateOut(BaseModel):
     id: str
     jws: str
     payload: dict[str, Any]
     status: str | None = None
+    log: LogProofOut | None = Field(default=None, description="the admission entry's inclusion proof (null until "
+                                                               "a checkpoint covers it)")
 
 
 class AdmittedResponse(BaseModel):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import timedelta, timezone
 from typing import Any
@@ -122,7 +122,7 @@ class Lifecycle:
     """The certificate lifecycle for one database and one signing key store."""
 
     def __init__(self, engine: Engine, read_engine: Engine, keystore: SigningKeySource, ledger: Ledger,
-                 settings: Settings, *, clock: Clock = SYSTEM) -> None:
+                 settings: Settings, *, clock: Clock = SYSTEM, log_proofs: Any | None = None) -> None:
         self.engine = engine
         self.read_engine = read_engine
         self.keystore = keystore
@@ -130,6 +130,7 @@ class Lifecycle:
         self.settings = settings        # read at each call: limits and names follow the live settings
         self.clock = clock
         self.status_documents = StatusDocuments(keystore, settings.status_ttl_s, clock)
+        self.log_proofs = log_proofs    # app.transparency.service.ProofReader: `log` proofs (SPEC §13)
 
     @property
     def gate(self) -> GateOptions:
@@ -274,7 +275,7 @@ class Lifecycle:
         self.revoke(cert_id, comment)
         with self.read_engine.connect() as conn:
             view = read_status(conn, cert_id, self.clock.now())
-        return self.status_documents.document(view)
+        return self._signed(view, lambda: self._view_after_commit(cert_id))
 
     # ------------------------------------------------------------------------------------------------ reads
 
@@ -288,8 +289,30 @@ class Lifecycle:
         return self.ledger.status(cert_id)
 
     def signed_status(self, cert_id: str) -> dict[str, Any]:
-        """The certificate's signed status document (SPEC §7)."""
-        return self.status_documents.document(self.ledger.status(cert_id))
+        """The certificate's signed status document (SPEC §7), with the log proof of its entry (§13)."""
+        return self._signed(self.ledger.status(cert_id), lambda: self.ledger.status(cert_id))
+
+    def _view_after_commit(self, cert_id: str) -> StatusView:
+        with self.read_engine.connect() as conn:
+            return read_status(conn, cert_id, self.clock.now())
+
+    def _signed(self, view: StatusView, reread: Callable[[], StatusView]) -> dict[str, Any]:
+        """Sign `view` with the proof of the entry behind it; if the status changed between the two reads,
+        read both once more (and sign without a proof if it changed again: the next request gets one)."""
+        if self.log_proofs is None:
+            return self.status_documents.document(view)
+        for attempt in range(2):
+            consistent, log = self.log_proofs.status_log(view.certificate_id, view.status, view.reason,
+                                                         view.property_id)
+            if consistent:
+                return self.status_documents.document(view, log)
+            if attempt == 0:
+                view = reread()
+        return self.status_documents.document(view)
+
+    def admission_log(self, cert_id: str) -> dict[str, Any] | None:
+        """The log proof of the certificate's admission entry, or None (no log, or not yet checkpointed)."""
+        return None if self.log_proofs is None else self.log_proofs.admission_log(cert_id)
 
     def list(self, *, robot_id: str | None = None, mission_id: str | None = None, status: str | None = None,
              limit: int = 50, cursor: str | None = None) -> tuple[list[tuple[Certificate, str]], str | None]:

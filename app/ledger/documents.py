@@ -30,20 +30,24 @@ class StatusDocuments:
         self.clock = clock
         self._cache = LRU(size)
 
-    def document(self, view: StatusView) -> dict[str, Any]:
-        """The signed document for `view` (a cached copy while it is younger than STATUS_CACHE_S)."""
+    def document(self, view: StatusView, log: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The signed document for `view` (a cached copy while it is younger than STATUS_CACHE_S).
+
+        `log` is the transparency-log proof of the entry behind the status (SPEC §13), signed with the rest.
+        """
         mono = self.clock.monotonic()
-        cached = self._cache.get(view)
+        key = (view, None if log is None else (log["entry_seq"], log["checkpoint"]))
+        cached = self._cache.get(key)
         if cached is not None and mono - cached[0] < STATUS_CACHE_S:
             doc: dict[str, Any] = cached[1]
             return doc
-        doc = status_document(view, self.keystore, self.ttl_s, self.clock.now())
-        self._cache.put(view, (mono, doc))
+        doc = status_document(view, self.keystore, self.ttl_s, self.clock.now(), log=log)
+        self._cache.put(key, (mono, doc))
         return doc
 
 
 def status_document(view: StatusView, keystore: SigningKeySource, ttl_s: int,
-                    now: datetime | None = None) -> dict[str, Any]:
+                    now: datetime | None = None, *, log: dict[str, Any] | None = None) -> dict[str, Any]:
     """The signed OCSP-style status (SPEC §7): the fields plus `jws` over exactly those fields.
 
     Signed anew on each call; `StatusDocuments` reuses one for a short while, as OCSP responders pre-produce.
@@ -53,6 +57,7 @@ def status_document(view: StatusView, keystore: SigningKeySource, ttl_s: int,
         "certificate_id": view.certificate_id, "status": view.status, "reason": view.reason,
         "property_id": view.property_id, "since": view.since, "evaluated_through": view.evaluated_through,
         "produced_at": format_recorded_at(now), "next_update": format_recorded_at(now + timedelta(seconds=ttl_s)),
+        "log": log,
     }
     return {**fields, "jws": jws.sign(fields, typ=jws.TYP_STATUS, keystore=keystore)}
 

@@ -31,3 +31,13 @@ class CheckpointRow(SQLModel, table=True):
     note: str = Field(sa_type=Text)
     created_at: str = Field(sa_type=Text)
     created_ms: int = Field(sa_type=BigInteger)
+
+
+class CertificateEntriesRow(SQLModel, table=True):
+    """A certificate's admission entry and the entry behind its current status (ledger seqs)."""
+
+    __tablename__ = "tlog_certificate_entries"
+
+    certificate_id: str = Field(primary_key=True, sa_type=Text)
+    admission_seq: int | None = Field(default=None, sa_type=BigInteger)
+    status_seq: int = Field(sa_type=BigInteger)

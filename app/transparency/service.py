@@ -8,6 +8,7 @@ checkpoint commits to, so a client never sees a tree size the log has not signed
 from __future__ import annotations
 
 import base64
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -51,6 +52,7 @@ class TransparencyLog:
         self.submitter = WitnessSubmitter(configs, registry=metrics_registry) if configs else None
         self.checkpointer = Checkpointer(engine, read_engine, signer, interval_ms=interval_ms,
                                          submitter=self.submitter)
+        self.proofs = ProofReader(read_engine)
         self._unlisten: Any = None
 
     @classmethod
@@ -79,6 +81,7 @@ class TransparencyLog:
             self._unlisten()
             self._unlisten = None
         self.checkpointer.stop()
+        self.proofs.stop()
         if self.submitter is not None:
             self.submitter.close()
 
@@ -217,3 +220,70 @@ def entry_proof(conn: Connection, entry_seq: int) -> dict[str, Any] | None:
            "entry": store.leaf_data(*row).decode("utf-8")}
     _PROOFS.put(key, out)
     return out
+
+
+def entry_says(log: dict[str, Any]) -> tuple[str, str | None, str | None]:
+    """The (status, reason, property_id) the entry in a `log` object sets: an admission sets `valid`."""
+    entry = json.loads(log["entry"])
+    if entry["kind"] == "admission":
+        return ("valid", None, None)
+    body = entry["body"]
+    return (body["status"], body.get("reason"), body.get("property_id"))
+
+
+class ProofReader:
+    """`log` objects for status documents and certificates (SPEC §13), on one long-lived read connection.
+
+    Like the status reader: single indexed SELECTs in WAL mode, no pool checkout; a proof is computed only the
+    first time an (entry, checkpoint) pair is asked for, then cached.
+    """
+
+    def __init__(self, read_engine: Engine) -> None:
+        self.engine = read_engine
+        self._lock = threading.Lock()
+        self._conn: Connection | None = None
+
+    def _entries(self, certificate_id: str) -> tuple[int | None, int] | None:
+        with self._lock:
+            if self._conn is None:
+                self._conn = self.engine.connect()
+            try:
+                got = store.certificate_entries(self._conn, certificate_id)
+            finally:
+                self._conn.rollback()  # end the read snapshot: the next call sees new commits
+        return got
+
+    def _log(self, entry_seq: int) -> dict[str, Any] | None:
+        with self.engine.connect() as conn:
+            return entry_proof(conn, entry_seq)
+
+    def status_log(self, certificate_id: str, status: str, reason: str | None,
+                   property_id: str | None) -> tuple[bool, dict[str, Any] | None]:
+        """(consistent, log): the proof of the entry behind the certificate's current status.
+
+        `consistent` is False when that entry does not set the given status (the status changed between the
+        two reads: the caller reads both again); `log` is None while no checkpoint covers the entry yet.
+        An `expired` status is computed from the certificate's expiry, so any entry is consistent with it.
+        """
+        seqs = self._entries(certificate_id)
+        if seqs is None:
+            return True, None
+        log = self._log(seqs[1])
+        if log is None:
+            return True, None
+        if status != "expired" and entry_says(log) != (status, reason, property_id):
+            return False, None
+        return True, log
+
+    def admission_log(self, certificate_id: str) -> dict[str, Any] | None:
+        """The proof of the certificate's admission entry (for `GET /v1/certificates/{id}`)."""
+        seqs = self._entries(certificate_id)
+        if seqs is None or seqs[0] is None:
+            return None
+        return self._log(seqs[0])
+
+    def stop(self) -> None:
+        with self._lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None

@@ -37,6 +37,12 @@ _UPSERT = ("INSERT INTO tlog_tiles (level, idx, hashes) VALUES (?, ?, ?) "
 _LEDGER_RANGE = ("SELECT seq, kind, certificate_id, body, recorded_at FROM ledger_entries "
                  "WHERE seq > ? AND seq <= ? ORDER BY seq")
 _LEDGER_HEAD = "SELECT MAX(seq) FROM ledger_entries"
+_ADMITTED = ("INSERT INTO tlog_certificate_entries (certificate_id, admission_seq, status_seq) VALUES (?, ?, ?) "
+             "ON CONFLICT (certificate_id) DO UPDATE SET admission_seq = excluded.admission_seq, "
+             "status_seq = excluded.status_seq")
+_STATUS_SET = ("INSERT INTO tlog_certificate_entries (certificate_id, admission_seq, status_seq) VALUES (?, NULL, ?) "
+               "ON CONFLICT (certificate_id) DO UPDATE SET status_seq = excluded.status_seq")
+STATUS_KINDS = ("status", "revocation")
 
 
 def _sql(conn: Connection, sql: str) -> str:
@@ -85,6 +91,24 @@ def append_entries(conn: Connection, entries: Sequence[LedgerEntry]) -> None:
         if size != first_index:
             raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
     append_leaf_hashes(conn, first_index, hashes, edge=edge)
+    note_certificate_entries(conn, [(e.seq, e.kind, e.certificate_id) for e in entries])
+
+
+def note_certificate_entries(conn: Connection, entries: Sequence[tuple[int, str, str | None]]) -> None:
+    """Remember each certificate's admission entry and the entry behind its current status (seq, kind, id)."""
+    admitted = [(cid, seq, seq) for seq, kind, cid in entries if kind == "admission" and cid is not None]
+    changed = [(cid, seq) for seq, kind, cid in entries if kind in STATUS_KINDS and cid is not None]
+    if admitted:
+        _run(conn, _ADMITTED, admitted)
+    if changed:
+        _run(conn, _STATUS_SET, changed)
+
+
+def certificate_entries(conn: Connection, certificate_id: str) -> tuple[int | None, int] | None:
+    """(admission seq, seq of the entry behind the current status) of a certificate, or None if unknown."""
+    row = _run(conn, "SELECT admission_seq, status_seq FROM tlog_certificate_entries WHERE certificate_id = ?",
+               (certificate_id,)).fetchone()
+    return None if row is None else (None if row[0] is None else int(row[0]), int(row[1]))
 
 
 def catch_up(conn: Connection, upto: int | None = None) -> int:
@@ -98,6 +122,7 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
         if len(rows) != stop - size or (rows and rows[0][0] != size + 1):
             raise TreeError(f"ledger entries {size + 1}..{stop} are not all present")
         append_leaf_hashes(conn, size, [merkle.leaf_hash(leaf_data(*r)) for r in rows])
+        note_certificate_entries(conn, [(r[0], r[1], r[2]) for r in rows])
         size = stop
     return size
 

@@ -3,6 +3,9 @@
 * ``tlog_tiles``: C2SP tlog-tiles hash tiles (height 8), one row per (level, index); ``hashes`` is the
   concatenation of up to 256 SHA-256 hashes. The rightmost tile of each level grows as leaves arrive; the
   database refuses to delete a tile, to change a full one, or to change the hashes already in a partial one.
+* ``tlog_certificate_entries``: per certificate, the seq of its admission entry and of the entry behind its
+  current status (its latest status or revocation entry, else the admission), kept with the tree, so a status
+  document can carry the inclusion proof of exactly that entry without searching the ledger.
 * ``tlog_checkpoints``: every checkpoint the log published, as served: the signed note with the witness
   cosignatures obtained before it was stored; append-only, and its size never shrinks.
 
@@ -32,6 +35,12 @@ def upgrade() -> None:
         sa.Column("level", sa.Integer, primary_key=True, autoincrement=False),
         sa.Column("idx", sa.BigInteger, primary_key=True, autoincrement=False),
         sa.Column("hashes", sa.LargeBinary, nullable=False),
+    )
+    op.create_table(
+        "tlog_certificate_entries",
+        sa.Column("certificate_id", sa.Text, primary_key=True),
+        sa.Column("admission_seq", sa.BigInteger),
+        sa.Column("status_seq", sa.BigInteger, nullable=False),
     )
     op.create_table(
         "tlog_checkpoints",
@@ -115,5 +124,5 @@ def downgrade() -> None:
         for name in ("tlog_tiles_no_delete", "tlog_tiles_extend_only",
                      "tlog_checkpoints_no_update", "tlog_checkpoints_no_delete", "tlog_checkpoints_grow"):
             op.execute(f"DROP TRIGGER IF EXISTS {name}")
-    for table in ("tlog_checkpoints", "tlog_tiles"):
+    for table in ("tlog_checkpoints", "tlog_certificate_entries", "tlog_tiles"):
         op.drop_table(table)

@@ -44,7 +44,9 @@ def get_certificate(cert_id: str, lifecycle: LifecycleDep, principal: PrincipalD
             raise Forbidden("this certificate belongs to another robot")
     else:
         require(principal, "fleet", "auditor")
-    return JSONResponse(certificate_document(row, lifecycle.status(cert_id).status))
+    doc = certificate_document(row, lifecycle.status(cert_id).status)
+    doc["log"] = lifecycle.admission_log(cert_id)  # inclusion of the admission entry in a checkpoint (§13)
+    return JSONResponse(doc)
 
 
 @router.get("/v1/certificates/{cert_id}/smt", response_model=None,

@@ -22,7 +22,7 @@ from app.api.deps import (
 )
 from app.api.responses import JSONResponse
 from app.api.routes.common import ERRORS, admission_response
-from app.api.schemas import AdmittedResponse, ErrorResponse, RejectedResponse
+from app.api.schemas import AdmittedResponse, ErrorResponse, LogProofOut, RejectedResponse
 from app.auth import require
 from app.certificates.schemas import RecertifyRequest
 from app.certificates.service import Lifecycle
@@ -43,6 +43,8 @@ class StatusOut(BaseModel):
     evaluated_through: int = Field(description="ledger seq up to which the policy has been applied")
     produced_at: str
     next_update: str
+    log: LogProofOut | None = Field(description="inclusion proof of the entry behind the status (SPEC §13); null "
+                                                "until a checkpoint covers it")
     jws: str = Field(description="compact JWS (typ veriros-status+jwt) over the other fields")
 
 
