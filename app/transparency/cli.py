@@ -8,6 +8,7 @@ every caller the same group to add its actions to.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,72 @@ def cmd_witness_key(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------------- monitor
+
+
+def _token(args: argparse.Namespace) -> str | None:
+    if args.token_file:
+        return Path(args.token_file).read_text(encoding="utf-8").strip() or None
+    return args.token or os.environ.get("VERIROS_TOKEN") or None
+
+
+def cmd_log_verify(args: argparse.Namespace) -> int:
+    """Audit the log; exit 0 when everything holds, 4 naming the first bad entry, 1 when it could not run."""
+    import json
+
+    from app.transparency.monitor import (
+        LogClient,
+        Monitor,
+        MonitorError,
+        MonitorOptions,
+        MonitorState,
+        parse_log_key,
+        parse_witness_key,
+    )
+
+    try:
+        token = _token(args)
+        options = MonitorOptions(
+            log_key=parse_log_key(read_key_arg(args.log_key)) if args.log_key else None,
+            witnesses=[parse_witness_key(read_key_arg(w)) for w in args.witness],
+            min_witnesses=args.min_witnesses,
+            from_checkpoint=Path(args.from_checkpoint).read_text(encoding="utf-8") if args.from_checkpoint else None,
+            replay=not args.no_replay)
+        if options.min_witnesses > len(options.witnesses):
+            return _err(f"--min-witnesses {options.min_witnesses} needs at least that many --witness keys", 2)
+        state_path = Path(args.state) if args.state else None
+        state = MonitorState.load(state_path) if state_path else None
+        client = LogClient(args.server, token=token)
+        try:
+            result, new_state = Monitor(client, options).run(state)
+        finally:
+            client.close()
+        if new_state is not None and state_path is not None:
+            new_state.save(state_path)
+    except MonitorError as exc:
+        return _err(exc.message)
+    except OSError as exc:
+        return _err(f"cannot read {exc.filename}: {exc.strerror}")
+    for note in result.notes:
+        print(f"veriros: note: {note}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    elif result.ok:
+        replay = result.replay
+        policy = (f"; {replay['status_entries_confirmed']} status entries of {replay['certificates']} "
+                  f"certificates re-derived from {replay['evidence']} evidence entries"
+                  + (f" ({replay['pending_changes']} not yet written)" if replay["pending_changes"] else "")
+                  if replay else "")
+        grown = "" if result.previous_size is None else f", consistent with size {result.previous_size} seen before"
+        print(f"OK: log {result.origin} size {result.size} root {result.root}{grown}; chain head "
+              f"{result.chain_head}{policy}" + (f"; cosigned by {', '.join(result.witnesses)}"
+                                                if result.witnesses else ""))
+    else:
+        where = f" at seq {result.first_bad_seq}" if result.first_bad_seq is not None else ""
+        print(f"INCONSISTENT{where}: {result.problem}")
+    return 0 if result.ok else 4
+
+
 # ---------------------------------------------------------------------------------------------------- register
 
 
@@ -90,4 +157,24 @@ def register(subparsers: Any) -> None:
     p.add_argument("--name", help="the key's name when it is created (default veriros-witness/<id>)")
     p.set_defaults(func=cmd_witness_key)
 
-    log_actions(subparsers)
+    p = log_actions(subparsers).add_parser(
+        "verify", help="audit the log: signatures, root, tiles, chain, consistency, and every status decision",
+        description="Read the log's checkpoint, hash tiles and entry bundles, recompute the Merkle root and the "
+                    "ledger chain, check consistency with the checkpoint seen last (--state) and replay the "
+                    "policy rules over the evidence. Exit 0 when all holds, 4 naming the first bad entry, "
+                    "1 when the check could not run.")
+    p.add_argument("--server", required=True, help="the CA's base URL")
+    p.add_argument("--state", help="state file: pins the log key and remembers the last verified checkpoint")
+    p.add_argument("--from-checkpoint", metavar="FILE", help="a checkpoint (signed note) the log must extend")
+    p.add_argument("--log-key", metavar="VKEY", help="the log's verifier key, or a file holding it "
+                   "(default: pinned in --state, else the key the server serves, trusted on first use)")
+    p.add_argument("--witness", action="append", default=[], metavar="VKEY",
+                   help="a witness's verifier key (or a file); repeatable")
+    p.add_argument("--min-witnesses", type=int, default=0, metavar="K",
+                   help="require cosignatures from at least K of the --witness keys (default 0)")
+    p.add_argument("--token", help="an auditor token (or $VERIROS_TOKEN): certificates for the policy replay, "
+                   "and the CA's stored chain to compare with")
+    p.add_argument("--token-file", help="read the token from this file")
+    p.add_argument("--no-replay", action="store_true", help="skip the policy replay (no token needed)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_log_verify)
