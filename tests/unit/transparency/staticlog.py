@@ -9,9 +9,11 @@ from __future__ import annotations
 import base64
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import httpx
+from starlette.testclient import TestClient
 
 from app.ledger.hashing import canonical_body, entry_bytes
 from app.transparency.checkpoint import Checkpoint, sign_checkpoint
@@ -19,6 +21,16 @@ from app.transparency.monitor import tile_path
 from app.transparency.note import Signer
 from app.transparency.verify import CompactRange, leaf_hash
 from tests.unit.transparency.naivetree import consistency
+
+
+@dataclass
+class CA:
+    """A CA running in-process, an auditor token, and its ledger as leaves and as parsed entries."""
+
+    client: TestClient
+    auditor: str
+    leaves: list[bytes]
+    entries: list[dict[str, Any]]
 
 
 def leaves_from_ndjson(text: str) -> list[bytes]:
