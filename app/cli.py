@@ -244,6 +244,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     except VerificationFailed as exc:
         print(f"INVALID: {exc.message}")
         return 1
+    from app.transparency.cli import check_verify_log  # the document's transparency-log proof (SPEC §13)
+    if (code := check_verify_log(args, text, summary)) != 0:
+        return code
     print("VALID: " + jsonio.dumps(summary))
     return 0
 
@@ -324,6 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jwks", help="JWKS file (else fetched from --server)")
     _client_args(p)
     _data_dir_arg(p)
+    from app.transparency.cli import add_verify_arguments  # --log-key, --witness, --min-witnesses
+    add_verify_arguments(p)
     p.set_defaults(func=cmd_verify)
 
     keys = sub.add_parser("keys", help="signing keys").add_subparsers(dest="keys_cmd", required=True, metavar="ACTION")

@@ -134,6 +134,79 @@ def cmd_log_verify(args: argparse.Namespace) -> int:
     return 0 if result.ok else 4
 
 
+# ---------------------------------------------------------------------------------------------------- verify
+
+
+def add_verify_arguments(p: argparse.ArgumentParser) -> None:
+    """`veriros verify` options for the transparency-log proof a status document or certificate carries."""
+    p.add_argument("--log-key", metavar="VKEY", help="check the document's log proof against this log key "
+                   "(`veriros log key`, GET /v1/log/key), or a file holding it")
+    p.add_argument("--witness", action="append", default=[], metavar="VKEY",
+                   help="a witness's verifier key (or a file) whose cosignature counts; repeatable")
+    p.add_argument("--min-witnesses", type=int, default=0, metavar="K",
+                   help="require cosignatures from at least K of the --witness keys (default 0)")
+
+
+def check_verify_log(args: argparse.Namespace, text: str, summary: dict[str, Any]) -> int:
+    """After `veriros verify` checked the signature: check the `log` proof. 0 when it holds (or there is
+    nothing to check), 4 when it fails (printed as INVALID), 2 for options that cannot apply."""
+    import json
+
+    from app.errors import VerificationFailed
+    from app.transparency.monitor import MonitorError, parse_log_key, parse_witness_key
+    from app.transparency.offline import check_log
+
+    doc: Any = None
+    if text.lstrip().startswith("{"):
+        try:
+            doc = json.loads(text)
+        except ValueError:
+            doc = None
+    raw_payload = summary.get("payload")
+    payload: dict[str, Any] = raw_payload if isinstance(raw_payload, dict) else {}
+    log = payload.get("log")
+    if log is None and isinstance(doc, dict):
+        log = doc.get("log")
+        if log is None and isinstance(doc.get("certificate"), dict):
+            log = doc["certificate"].get("log")
+    if not args.log_key:
+        if args.witness or args.min_witnesses:
+            return _err("--witness and --min-witnesses need --log-key", 2)
+        if log is not None:
+            print("veriros: note: the log proof was not checked; give --log-key", file=sys.stderr)
+        return 0
+    if args.min_witnesses > len(args.witness):
+        return _err(f"--min-witnesses {args.min_witnesses} needs at least that many --witness keys", 2)
+    try:
+        log_key = parse_log_key(read_key_arg(args.log_key))
+        witnesses = [parse_witness_key(read_key_arg(w)) for w in args.witness]
+    except MonitorError as exc:
+        return _err(exc.message)
+    except OSError as exc:
+        return _err(f"cannot read {exc.filename}: {exc.strerror}")
+    kind = summary.get("kind")
+    if log is None:
+        print(f"INVALID: {args.file} carries no log proof (--log-key was given)")
+        return 4
+    try:
+        if kind == "status":
+            result = check_log(log, log_key, witnesses=witnesses, min_witnesses=args.min_witnesses,
+                               certificate_id=payload.get("certificate_id"), status=payload)
+        elif kind == "certificate":
+            jws = None
+            if isinstance(doc, dict):
+                jws = doc.get("jws") or (doc.get("certificate") or {}).get("jws")
+            result = check_log(log, log_key, witnesses=witnesses, min_witnesses=args.min_witnesses,
+                               certificate_id=summary.get("certificate_id"), certificate_jws=jws)
+        else:
+            return _err(f"a {kind} carries no log proof; --log-key applies to status documents and certificates", 2)
+    except VerificationFailed as exc:
+        print(f"INVALID: {exc.message}")
+        return 4
+    summary["log"] = result
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------------- register
 
 
