@@ -23,6 +23,7 @@ import base64
 import json
 import os
 import secrets
+import threading
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -92,46 +93,77 @@ def parse_bundle(data: bytes, expected: int) -> list[bytes]:
 
 @dataclass(frozen=True, slots=True)
 class Leaf:
-    """A leaf read back as a ledger entry."""
+    """A leaf read back as a ledger entry (`body` parsed, numbers as the JSON text has them)."""
 
     seq: int
     kind: str
     certificate_id: str | None
     body_text: str
     recorded_at: str
+    body: Any
 
 
+_REWRITTEN = ("the entry the log serves does not hash to the leaf in its hash tiles: the entry was rewritten "
+              "after it was logged")
 _TAIL = ',"certificate_id":'
+_FIELDS = frozenset({"body", "certificate_id", "kind", "recorded_at", "seq"})
+_dumps_sorted = json.JSONEncoder(ensure_ascii=False, sort_keys=True, separators=(",", ":"), allow_nan=False,
+                                 check_circular=False).encode
+
+
+class _Floats(threading.local):
+    seen = False
+
+
+_floats = _Floats()
+
+
+def _float(text: str) -> float:
+    _floats.seen = True
+    return float(text)
+
+
+# One decoder for every leaf; it notes (per thread) whether a non-integer number was read.
+_decode = json.JSONDecoder(parse_float=_float).decode
+
+
+def _canonical(body: Any, body_text: str, has_float: bool) -> bool:
+    """Is `body_text` exactly the RFC 8785 text of `body`? Sorted compact JSON is RFC 8785 when the text is ASCII
+    and holds no non-integer number (floats need ECMAScript formatting, non-ASCII keys UTF-16 order): use
+    that, and the full canonicaliser only for the rest."""
+    if not has_float and body_text.isascii():
+        try:
+            return bool(_dumps_sorted(body) == body_text)
+        except (TypeError, ValueError):
+            return False
+    try:
+        return canonical_body(body) == body_text
+    except CanonicalError:
+        return False
 
 
 def parse_leaf(data: bytes, seq: int) -> Leaf:
     """Read a leaf as the §6 entry it must be, in exactly the RFC 8785 bytes the chain hashes (or BadEntry)."""
     try:
         text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        raise BadEntry(seq, "the leaf is not UTF-8") from None
-    cut = text.rfind(_TAIL)  # the fixed fields follow the body; a string value cannot hold an unescaped quote
-    if not text.startswith('{"body":') or cut < 0:
+        _floats.seen = False
+        entry = _decode(text)
+    except (UnicodeDecodeError, ValueError):
+        raise BadEntry(seq, "the leaf is not a ledger entry (not UTF-8 JSON)") from None
+    if not isinstance(entry, dict) or entry.keys() != _FIELDS:
         raise BadEntry(seq, "the leaf is not a ledger entry ({body, certificate_id, kind, recorded_at, seq})")
-    body_text = text[8:cut]
-    try:
-        tail = json.loads("{" + text[cut + 1:])
-    except ValueError:
-        raise BadEntry(seq, "the leaf is not a ledger entry (its fixed fields do not parse)") from None
-    if not isinstance(tail, dict) or set(tail) != {"certificate_id", "kind", "recorded_at", "seq"}:
-        raise BadEntry(seq, "the leaf does not have exactly the fields of a ledger entry")
-    cid, kind, recorded_at, leaf_seq = tail["certificate_id"], tail["kind"], tail["recorded_at"], tail["seq"]
+    cid, kind, recorded_at, leaf_seq = entry["certificate_id"], entry["kind"], entry["recorded_at"], entry["seq"]
     if leaf_seq != seq or isinstance(leaf_seq, bool):
         raise BadEntry(seq, f"leaf {seq - 1} holds the entry with seq {leaf_seq!r}")
     if not isinstance(kind, str) or not isinstance(recorded_at, str) or not (cid is None or isinstance(cid, str)):
         raise BadEntry(seq, "the leaf's kind, recorded_at or certificate_id has the wrong type")
-    try:
-        canonical = canonical_body(json.loads(body_text))
-    except (ValueError, CanonicalError):
-        raise BadEntry(seq, "the entry's body is not valid RFC 8785 JSON") from None
-    if canonical != body_text or entry_bytes(seq, kind, cid, body_text, recorded_at) != data:
+    # The fixed fields follow the body, and no string value can hold an unescaped quote: the last
+    # occurrence of the certificate_id key is the real one.
+    cut = text.rfind(_TAIL)
+    body_text = text[8:cut] if text.startswith('{"body":') and cut > 8 else ""
+    if not _canonical(entry["body"], body_text, _floats.seen) or entry_bytes(seq, kind, cid, body_text, recorded_at) != data:
         raise BadEntry(seq, "the leaf is not the RFC 8785 form of its entry, so it is not what the chain hashes")
-    return Leaf(seq, kind, cid, body_text, recorded_at)
+    return Leaf(seq, kind, cid, body_text, recorded_at, entry["body"])
 
 
 # ---------------------------------------------------------------------------------------------------- state
@@ -291,7 +323,7 @@ class MonitorOptions:
     min_witnesses: int = 0
     from_checkpoint: str | None = None
     replay: bool = True
-    check_tiles: bool = True
+    all_tiles: bool = False  # also read every full level-0 tile (the level-1 tiles cover them already)
 
 
 class Monitor:
@@ -397,6 +429,9 @@ class Monitor:
         tree = CompactRange(on_subtree)
         prev = GENESIS_HASH
         replay = PolicyReplay(self._certificate_payload) if self.options.replay else None
+        # Problems found while reading are kept, not raised at once: a rewritten entry can make the policy
+        # replay stumble a few entries later, and the report must name the rewritten one (the lowest seq).
+        found: list[tuple[int, str]] = []
         leaf_hashes = bytearray()
         full, rest = divmod(cp.size, TILE_WIDTH)
         jobs: list[tuple[str, ...]] = []
@@ -404,7 +439,9 @@ class Monitor:
         for n in range(full + (1 if rest else 0)):
             w = TILE_WIDTH if n < full else rest
             paths: tuple[str, ...] = (tile_path("entries", n, None if w == TILE_WIDTH else w),)
-            if self.options.check_tiles:
+            # Full level-0 tiles are covered by the level-1 tiles checked below (each hashes to one entry
+            # there); the partial one at the right edge is not, so it is read with its bundle.
+            if self.options.all_tiles or w != TILE_WIDTH:
                 paths += (tile_path(0, n, None if w == TILE_WIDTH else w),)
             jobs.append(paths)
             widths.append(w)
@@ -419,7 +456,7 @@ class Monitor:
             except ValueError as exc:
                 raise LogInconsistent(f"entry bundle {n} is malformed: {exc}", seq=n * TILE_WIDTH + 1) from None
             tile: bytes | None = None
-            if self.options.check_tiles:
+            if len(fetched) > 1:
                 tile = fetched[1] if fetched[1] is not None else self._full_fallback(0, n, w)
                 if tile is None or len(tile) < w * HASH_SIZE:
                     raise LogInconsistent(f"the log does not serve hash tile {jobs[n][1]} that its checkpoint "
@@ -429,28 +466,38 @@ class Monitor:
                 index = base + i
                 seq = index + 1
                 lh = leaf_hash(data)
-                if tile is not None and tile[i * HASH_SIZE:(i + 1) * HASH_SIZE] != lh:
-                    raise LogInconsistent("the entry the log serves does not hash to the leaf in its hash tile "
-                                          f"{jobs[n][1]}: the entry was rewritten after it was logged", seq=seq)
-                if old_leaves is not None and index * HASH_SIZE < len(old_leaves) and \
-                        old_leaves[index * HASH_SIZE:(index + 1) * HASH_SIZE] != lh:
-                    raise LogInconsistent("this entry differs from the one the log served when this monitor last "
-                                          "verified it: history was rewritten", seq=seq)
-                leaf = parse_leaf(data, seq)
-                prev = chain_hash(prev, data)
-                self._chain += prev
-                if replay is not None:
-                    replay.feed(seq, leaf.kind, leaf.certificate_id, leaf.body_text, leaf.recorded_at)
                 tree.append(lh)
                 leaf_hashes += lh
+                prev = chain_hash(prev, data)
+                self._chain += prev
                 if tree.size in roots_at:
                     seen_roots[tree.size] = tree.root()
+                if found:
+                    continue  # judged already: only the hashes are still needed
+                if tile is not None and tile[i * HASH_SIZE:(i + 1) * HASH_SIZE] != lh:
+                    found.append((seq, _REWRITTEN))
+                    continue
+                if old_leaves is not None and index * HASH_SIZE < len(old_leaves) and \
+                        old_leaves[index * HASH_SIZE:(index + 1) * HASH_SIZE] != lh:
+                    found.append((seq, "this entry differs from the one the log served when this monitor last "
+                                       "verified it: history was rewritten"))
+                    continue
+                try:
+                    leaf = parse_leaf(data, seq)
+                    if replay is not None:
+                        replay.feed(seq, leaf.kind, leaf.certificate_id, leaf.body_text, leaf.recorded_at, leaf.body)
+                except BadEntry as exc:
+                    found.append((exc.seq, exc.detail))
         root = tree.root()
-        if root != cp.root_hash:
-            raise LogInconsistent(f"the entries hash to root {base64.b64encode(root).decode()}, not the checkpoint's "
-                                  f"{result.root}")
-        if self.options.check_tiles:
-            self._check_upper_tiles(cp.size, computed)
+        located = self._check_upper_tiles(cp.size, computed, leaf_hashes)
+        if located is not None:
+            found.append(located)
+        if root != cp.root_hash and not found:
+            found.append((1, f"the entries hash to root {base64.b64encode(root).decode()}, not the checkpoint's "
+                             f"{result.root}"))
+        if found:
+            seq, message = min(found)
+            raise LogInconsistent(message, seq=seq)
         for what, old, _ in prior:
             got = seen_roots.get(old.size, tree.root() if old.size == 0 else None)
             if old.size and got != old.root_hash:
@@ -460,7 +507,10 @@ class Monitor:
         result.chain_head = prev.hex()
         self._compare_chain(cp.size, prev, result)
         if replay is not None:
-            result.replay = replay.finish().to_dict()
+            try:
+                result.replay = replay.finish().to_dict()
+            except BadEntry as exc:
+                raise LogInconsistent(exc.detail, seq=exc.seq) from None
         else:
             result.notes.append("policy replay skipped (--no-replay)")
         return MonitorState(key.vkey, self.note_text, cp.size, cp.root_hash, prev.hex(), bytes(leaf_hashes))
@@ -479,8 +529,13 @@ class Monitor:
                 return None
         return full[:width * HASH_SIZE]
 
-    def _check_upper_tiles(self, size: int, computed: dict[int, list[bytes]]) -> None:
-        """Hash tiles at level 1 and up: each served tile equals the subtree hashes recomputed from the leaves."""
+    def _check_upper_tiles(self, size: int, computed: dict[int, list[bytes]],
+                           leaf_hashes: bytes | bytearray) -> tuple[int, str] | None:
+        """Hash tiles at level 1 and up must equal the subtree hashes recomputed from the entries.
+
+        Returns (seq, problem) for the first difference, located down to the entry: the lowest level's first
+        differing hash names a 256-entry block, whose level-0 tile then names the leaf.
+        """
         level = 1
         while size >> (TILE_HEIGHT * level):
             count = size >> (TILE_HEIGHT * level)  # complete hashes at this level
@@ -490,11 +545,35 @@ class Monitor:
                 path = tile_path(level, n, None if w == TILE_WIDTH else w)
                 tile = self.client.log_get(path) or self._full_fallback(level, n, w)
                 want = b"".join(hashes[n * TILE_WIDTH:n * TILE_WIDTH + w])
-                if tile is None or tile[:w * HASH_SIZE] != want:
-                    first = n * TILE_WIDTH * (TILE_WIDTH ** level)
-                    raise LogInconsistent(f"hash tile {path} is missing or differs from the hashes of the entries "
-                                          f"it covers (entries from seq {first + 1})", seq=first + 1)
+                if tile is not None and tile[:w * HASH_SIZE] == want:
+                    continue
+                if tile is None or len(tile) < w * HASH_SIZE:
+                    first = n * TILE_WIDTH ** (level + 1)
+                    return first + 1, f"the log does not serve hash tile {path} that its checkpoint covers"
+                k = next(j for j in range(w) if tile[j * HASH_SIZE:(j + 1) * HASH_SIZE] != want[j * HASH_SIZE:
+                                                                                             (j + 1) * HASH_SIZE])
+                block = n * TILE_WIDTH + k  # a subtree of 256**level entries whose served hash differs
+                if level == 1:
+                    return self._locate_leaf(block, leaf_hashes)
+                first = block * TILE_WIDTH ** level
+                return first + 1, (f"hash tile {path} differs from the hashes of the entries it covers (from seq "
+                                   f"{first + 1}), while the tiles below agree: the tiles contradict each other")
             level += 1
+        return None
+
+    def _locate_leaf(self, block: int, leaf_hashes: bytes | bytearray) -> tuple[int, str]:
+        """Within a full 256-entry block whose hash differs, the first entry whose leaf hash differs."""
+        tile = self.client.log_get(tile_path(0, block))
+        first = block * TILE_WIDTH
+        if tile is None or len(tile) != TILE_WIDTH * HASH_SIZE:
+            return first + 1, (f"the entries from seq {first + 1} to {first + TILE_WIDTH} do not hash to the log's "
+                               f"tiles, and the log does not serve {tile_path(0, block)}")
+        for j in range(TILE_WIDTH):
+            at = (first + j) * HASH_SIZE
+            if tile[j * HASH_SIZE:(j + 1) * HASH_SIZE] != leaf_hashes[at:at + HASH_SIZE]:
+                return first + j + 1, _REWRITTEN
+        return first + 1, (f"hash tile {tile_path(0, block)} does not hash to its entry in {tile_path(1, block // 256)}"
+                           ": the tiles contradict each other")
 
     def _cross_check_proof(self, old: Checkpoint, cp: Checkpoint, what: str, result: MonitorResult) -> None:
         """The log's own consistency proof from `old` must verify (an independent check of the producer)."""

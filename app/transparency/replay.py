@@ -24,13 +24,13 @@ import json
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from decimal import Decimal
 from typing import Any
 
 from app.errors import VerificationFailed
-from app.ledger.hashing import CanonicalError, LedgerEntry, canonical_body, ledger_value, parse_recorded_at
+from app.ledger.hashing import CanonicalError, canonical_body, ledger_value, parse_recorded_at
 from app.policy import rules
-from app.policy.rules import CertificatePolicy, CertState, Transition
-from app.policy.worker import observation
+from app.policy.rules import CertificatePolicy, CertState, Observation, Transition
 
 KIND_ADMISSION = "admission"
 KIND_EVIDENCE = "evidence"
@@ -91,10 +91,12 @@ class PolicyReplay:
         self._last_answered = 0  # highest evidence seq a worker-written entry has answered
         self.summary = ReplaySummary()
 
-    def feed(self, seq: int, kind: str, certificate_id: str | None, body_text: str, recorded_at: str) -> None:
-        """Check one entry against the replayed state (raises BadEntry)."""
+    def feed(self, seq: int, kind: str, certificate_id: str | None, body_text: str, recorded_at: str,
+             body: Any = None) -> None:
+        """Check one entry against the replayed state (raises BadEntry); `body` is `body_text` parsed, if the
+        caller has it already."""
         if kind == KIND_EVIDENCE:
-            self._evidence(seq, certificate_id, body_text, recorded_at)
+            self._evidence(seq, certificate_id, json.loads(body_text) if body is None else body, recorded_at)
         elif kind == KIND_ADMISSION:
             self._admission(seq, certificate_id, body_text)
         elif kind in (KIND_STATUS, KIND_REVOCATION):
@@ -144,12 +146,12 @@ class PolicyReplay:
                 raise BadEntry(seq, f"certificate {cid} supersedes {supersedes}, which the log never admitted")
             old.successor_admitted.add(cid)
 
-    def _evidence(self, seq: int, cid: str | None, body_text: str, recorded_at: str) -> None:
+    def _evidence(self, seq: int, cid: str | None, body: Any, recorded_at: str) -> None:
         cert = self._certs.get(cid) if cid is not None else None
         if cert is None:
             raise BadEntry(seq, f"evidence for {cid!r}, a certificate the log never admitted")
         try:
-            obs = observation(LedgerEntry(seq, KIND_EVIDENCE, cid, body_text, recorded_at, ""), with_time=cert.timed)
+            obs = observation(seq, body, recorded_at, with_time=cert.timed)
         except (KeyError, ValueError, TypeError, ArithmeticError) as exc:
             raise BadEntry(seq, f"evidence the policy cannot read ({type(exc).__name__}: {exc})") from None
         cert.state, tr = rules.observe(cert.policy, cert.state, obs)
@@ -225,6 +227,18 @@ class PolicyReplay:
             raise BadEntry(seq, f"the recorded change differs from what the policy rules produce for {what}: "
                            f"recorded {_short(body_text)}, expected {_short(want)}")
         return tr
+
+
+def observation(seq: int, body: Any, recorded_at: str, *, with_time: bool) -> Observation:
+    """An evidence entry as the policy sees it: the worker's reading (app/policy/worker.py `observation`) of an
+    already parsed body; a unit test holds the two equal over real entries."""
+    c = body.get("counters") or {}
+    rob = body.get("robustness")
+    return Observation(
+        ledger_seq=seq, property_id=body["property_id"], t=Decimal(body["t"]),
+        robustness=None if rob is None else Decimal(rob), failures=int(c.get("failures", 0)),
+        trials=int(c.get("trials", 0)), config_sha256=body.get("config_sha256"),
+        recorded_at=parse_recorded_at(recorded_at) if with_time else None)
 
 
 def _short(text: str, limit: int = 300) -> str:

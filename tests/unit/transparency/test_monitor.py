@@ -224,9 +224,7 @@ def test_a_missing_bundle_is_named(ca: CA, log_key: Signer) -> None:
 
 
 def test_a_vanished_partial_tile_falls_back_to_the_full_one(ca: CA, log_key: Signer) -> None:
-    leaves = (ca.leaves * 30)[:300]
-    renumbered = [parse_leaf(x, i % len(ca.leaves) + 1) for i, x in enumerate(leaves)]
-    fixed = [entry_bytes(i + 1, e.kind, e.certificate_id, e.body_text, e.recorded_at) for i, e in enumerate(renumbered)]
+    fixed = renumbered(ca, 300)
     log = StaticLog(log_key, fixed)
     log.build(size=100)
     partial = {k: v for k, v in log.served.items() if ".p/" in k}
@@ -237,6 +235,32 @@ def test_a_vanished_partial_tile_falls_back_to_the_full_one(ca: CA, log_key: Sig
     result, _ = monitor(ca, log, replay=False, token=False).run(None)
     assert result.ok, result.problem
     assert result.size == 100
+
+
+def renumbered(ca: CA, n: int) -> list[bytes]:
+    """`n` leaves made of the CA's entries repeated, with seqs 1..n (a bigger log for the tile tests)."""
+    leaves = (ca.leaves * (n // len(ca.leaves) + 1))[:n]
+    parsed = [parse_leaf(x, i % len(ca.leaves) + 1) for i, x in enumerate(leaves)]
+    return [entry_bytes(i + 1, e.kind, e.certificate_id, e.body_text, e.recorded_at) for i, e in enumerate(parsed)]
+
+
+@pytest.mark.parametrize("index", [0, 100, 255, 256, 700, 1030])
+def test_a_rewrite_in_a_larger_log_is_located_through_the_tile_levels(ca: CA, log_key: Signer, index: int) -> None:
+    leaves = renumbered(ca, 1040)
+    log = StaticLog(log_key, leaves)
+    e = parse_leaf(leaves[index], index + 1)
+    log.rewrite_bundle(index, entry_bytes(index + 1, e.kind, e.certificate_id, e.body_text,
+                                          "2000-01-01T00:00:00.000000Z"))  # the same entry, another time
+    result, _ = monitor(ca, log, replay=False, token=False).run(None)
+    assert (result.ok, result.first_bad_seq) == (False, index + 1), result.problem
+    assert "rewritten" in str(result.problem)
+
+
+def test_a_forged_upper_tile_is_named(ca: CA, log_key: Signer) -> None:
+    log = StaticLog(log_key, renumbered(ca, 600))
+    log.served[tile_path(1, 0, 2)] = log.served[tile_path(1, 0, 2)][:32] + bytes(32)
+    result, _ = monitor(ca, log, replay=False, token=False).run(None)
+    assert (result.ok, result.first_bad_seq) == (False, 257) and "contradict" in str(result.problem)
 
 
 def test_tile_paths_follow_tlog_tiles() -> None:
@@ -262,6 +286,20 @@ def test_a_leaf_at_the_wrong_index_is_bad() -> None:
         parse_leaf(data, 3)
     with pytest.raises(BadEntry, match="not a ledger entry"):
         parse_leaf(b'{"x":1}', 1)
+
+
+@pytest.mark.parametrize(("body", "canonical"), [
+    ('{"diag":{"x":1e-7}}', True), ('{"diag":{"x":1e-07}}', False), ('{"diag":{"x":0.5},"t":"1"}', True),
+    ('{"t":"1","diag":{}}', False), ('{ "t":"1"}', False), ('{"z":2,"\\u00e9":1}', False),
+    ('{"z":2,"é":1}', True), ('{"é":1,"z":2}', False), ('{"a":1,"a":1}', False), ('{"x":NaN}', False),
+])
+def test_leaves_must_be_exactly_rfc8785(body: str, canonical: bool) -> None:
+    data = entry_bytes(1, "evidence", "c", body, "2026-01-01T00:00:00.000000Z")
+    if canonical:
+        assert parse_leaf(data, 1).body_text == body
+    else:
+        with pytest.raises(BadEntry, match="RFC 8785"):
+            parse_leaf(data, 1)
 
 
 def test_state_files_round_trip(tmp_path: Path, log_key: Signer) -> None:

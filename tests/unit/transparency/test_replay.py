@@ -10,9 +10,9 @@ from typing import Any
 import pytest
 
 from app.certs.jws import TYP_CERT, verify_token
-from app.ledger.hashing import canonical_body, format_recorded_at, ledger_value
-from app.policy import rules
-from app.transparency.replay import BadEntry, PolicyReplay
+from app.ledger.hashing import LedgerEntry, canonical_body, format_recorded_at, ledger_value
+from app.policy import rules, worker
+from app.transparency.replay import BadEntry, PolicyReplay, observation
 from tests.unit.transparency.staticlog import CA
 
 
@@ -91,6 +91,17 @@ def test_a_second_admission_of_the_same_certificate_is_bad(ca: CA) -> None:
     first = ca.entries[0]
     with pytest.raises(BadEntry, match="admitted a second time"):
         feed(PolicyReplay(payloads(ca)), [first, {**first, "seq": 2}])
+
+
+@pytest.mark.parametrize("with_time", [False, True])
+def test_the_replay_reads_evidence_exactly_as_the_worker_does(ca: CA, with_time: bool) -> None:
+    for e in ca.entries:
+        if e["kind"] == "evidence":
+            text = canonical_body(e["body"])
+            mine = observation(e["seq"], json.loads(text), e["recorded_at"], with_time=with_time)
+            theirs = worker.observation(LedgerEntry(e["seq"], "evidence", e["certificate_id"], text,
+                                                    e["recorded_at"], e["hash"]), with_time=with_time)
+            assert mine == theirs
 
 
 # ------------------------------------------------------------------------------------------------ the timer
