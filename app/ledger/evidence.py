@@ -23,6 +23,9 @@ from app.numbers import NumberError, json_number_text
 
 MAX_TUPLES = 1000
 MAX_DIAG_CHARS = 65536
+# A transparency-log entry bundle prefixes each entry with a uint16 length (C2SP tlog-tiles), so a whole entry
+# (this body plus at most ~300 bytes of seq, kind, certificate id and time around it) must stay under 64 KiB.
+MAX_BODY_BYTES = 65535 - 512
 MAX_SEQ = 2**53 - 1
 TUPLE_FIELDS = frozenset({"seq", "t", "property_id", "robustness", "counters", "pta_hash", "config_sha256", "diag",
                           "job_id"})
@@ -153,9 +156,12 @@ def prepare_tuple(meta: CertMeta, tup: Any, where: str) -> PreparedTuple:
     if len(text) > MAX_DIAG_CHARS:
         raise InvalidInput(f"{where} is larger than {MAX_DIAG_CHARS} characters", field=f"{where}.diag")
     try:
-        text.encode("utf-8")
+        size = len(text.encode("utf-8"))
     except UnicodeEncodeError:
         raise InvalidInput(f"{where} holds a lone surrogate (not valid Unicode)", field=where) from None
+    if size > MAX_BODY_BYTES:
+        raise InvalidInput(f"{where} is {size} bytes as stored, more than {MAX_BODY_BYTES} (a log entry is at most "
+                           "64 KiB)", field=f"{where}.diag")
     return PreparedTuple(seq, text)
 
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import base64
+import json
 import stat
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -122,3 +124,27 @@ def test_bad_proof_parameters_are_422_naming_the_field(client: TestClient, url: 
 def test_the_read_api_needs_no_token_and_ignores_a_bad_one(client: TestClient) -> None:
     r = client.get("/v1/log/checkpoint", headers={"Authorization": "Bearer nonsense"})
     assert r.status_code == 200
+
+
+def test_an_entry_too_long_for_an_entry_bundle_is_refused_at_ingestion(client: TestClient, auth: Any) -> None:
+    r = client.post("/v1/admissions", content=json.dumps({"robot_id": "amr-1", "jobs": [
+        {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}),
+        headers={**auth("fleet"), "Content-Type": "application/json"})
+    cert = r.json()["certificate"]
+    robot = {**auth("robot", "amr-1"), "Content-Type": "application/json"}
+
+    def post(diag_text: str, seq: int) -> Any:
+        t = {"seq": seq, "t": 1, "property_id": "leg_deadlines", "job_id": "leg-1", "robustness": 1,
+             "pta_hash": cert["payload"]["pta"]["hash"], "diag": {"note": diag_text}}
+        return client.post(f"/v1/certificates/{cert['id']}/evidence", content=json.dumps({"tuples": [t]}),
+                           headers=robot)
+
+    big = post("\u00e9" * 40_000, 1)  # 40 000 characters, 80 000 bytes in UTF-8
+    assert big.status_code == 422 and big.json()["error"]["field"] == "tuples[0].diag"
+    ok = post("\u00e9" * 30_000, 2)
+    assert ok.status_code == 202
+    seq = ok.json()["ledger_head"]["seq"]
+    _publish(client)
+    bundle = client.get(f"/v1/log/tile/entries/000.p/{seq}")
+    assert bundle.status_code == 200
+    assert len(decode_bundle(bundle.content)[-1]) > 60_000
