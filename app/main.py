@@ -126,6 +126,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
         app.state.tlog = TransparencyLog.from_settings(settings, app.state.engine, app.state.read_engine,
                                                        metrics.registry).start(app.state.ledger.on_append)
         extras.append(app.state.tlog)
+        app.state.ready_checks = [*getattr(app.state, "ready_checks", []), *app.state.tlog.ready_checks()]
         app.state.lifecycle = Lifecycle(app.state.engine, app.state.read_engine, keystore, app.state.ledger,
                                         settings, clock=clock, log_proofs=app.state.tlog.proofs)
         if run_worker:  # the policy worker (a lease keeps one active per database)

@@ -31,6 +31,18 @@ _ENTRY = text("SELECT seq, kind, certificate_id, body, recorded_at FROM ledger_e
 
 
 @dataclass(frozen=True, slots=True)
+class ReadyCheck:
+    """A named readiness check with its figures (the shape `/readyz` collects from `app.state.ready_checks`)."""
+
+    name: str
+    ok: bool
+    detail: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, **self.detail}
+
+
+@dataclass(frozen=True, slots=True)
 class TileAnswer:
     """Bytes of a tile or entry bundle and whether it is full (immutable, cacheable for a year)."""
 
@@ -54,6 +66,27 @@ class TransparencyLog:
                                          submitter=self.submitter)
         self.proofs = ProofReader(read_engine)
         self._unlisten: Any = None
+        if metrics_registry is not None:
+            self._register_metrics(metrics_registry)
+
+    def _register_metrics(self, registry: Any) -> None:
+        from prometheus_client import Gauge
+
+        size = Gauge("veriros_log_checkpoint_size", "Tree size of the latest published checkpoint", registry=registry)
+        age = Gauge("veriros_log_checkpoint_age_seconds", "Age of the latest published checkpoint", registry=registry)
+        tree = Gauge("veriros_log_tree_size", "Leaves in the Merkle tree (ledger entries)", registry=registry)
+        size.set_function(lambda: float(self._latest_figures()[1]))
+        age.set_function(lambda: float(self._latest_figures()[2]))
+        tree.set_function(lambda: float(self._latest_figures()[0]))
+
+    def _latest_figures(self) -> tuple[int, int, float]:
+        """(tree size, checkpoint size, checkpoint age in seconds); -1 for a missing checkpoint."""
+        with self.read_engine.connect() as conn:
+            size = store.tree_size(conn)
+            last = checkpoints.latest(conn)
+        if last is None:
+            return size, -1, -1.0
+        return size, last.size, max(0.0, self.checkpointer.clock() - last.created_ms / 1000)
 
     @classmethod
     def from_settings(cls, settings: Any, engine: Engine, read_engine: Engine,
@@ -90,19 +123,27 @@ class TransparencyLog:
         """The log's verifier key, `<origin>+<key id>+<base64(0x01 || key)>`."""
         return self.signer.verifier.vkey
 
-    def health(self) -> dict[str, Any]:
-        """Tree and checkpoint sizes, witness states and refusals, and any problem (for /healthz)."""
-        with self.read_engine.connect() as conn:
-            size = store.tree_size(conn)
-            last = checkpoints.latest(conn)
-        out: dict[str, Any] = {
-            "origin": self.signer.name, "tree_size": size,
-            "checkpoint_size": None if last is None else last.size,
-            "problem": self.checkpointer.problem,
+    def ready_checks(self) -> list[Callable[[Any], Any]]:
+        """Readiness checks for `/readyz` (SPEC §14): the checkpoint keeps up, no witness refused the last one."""
+        return [self.checkpoint_check, self.witness_check]
+
+    def checkpoint_check(self, state: Any = None) -> ReadyCheck:
+        """Fails when the log found its tree smaller than a checkpoint it signed, or when new entries have
+        waited for a checkpoint much longer than the interval (the checkpointer is stuck)."""
+        size, cp_size, age = self._latest_figures()
+        stale_after = max(5.0, 20 * self.checkpointer.interval_ms / 1000)
+        problem = self.checkpointer.problem
+        ok = problem is None and cp_size >= 0 and (cp_size == size or age <= stale_after)
+        return ReadyCheck("transparency_checkpoint", ok, {"tree_size": size, "checkpoint_size": cp_size,
+                                                           "checkpoint_age_s": round(age, 3), "problem": problem})
+
+    def witness_check(self, state: Any = None) -> ReadyCheck:
+        """Fails while a configured witness's last answer was a refusal or an error (counted in /metrics)."""
+        witnesses = [] if self.submitter is None else self.submitter.status()
+        ok = all(w["last_problem"] is None for w in witnesses)
+        return ReadyCheck("transparency_witnesses", ok, {
             "witness_refusals": 0 if self.submitter is None else self.submitter.refusals_total,
-            "witnesses": [] if self.submitter is None else self.submitter.status(),
-        }
-        return out
+            "witnesses": witnesses})
 
 
 # ---------------------------------------------------------------------------------------------------- read API

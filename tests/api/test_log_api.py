@@ -148,3 +148,29 @@ def test_an_entry_too_long_for_an_entry_bundle_is_refused_at_ingestion(client: T
     bundle = client.get(f"/v1/log/tile/entries/000.p/{seq}")
     assert bundle.status_code == 200
     assert len(decode_bundle(bundle.content)[-1]) > 60_000
+
+
+def test_readiness_and_metrics_report_the_checkpoint(client: TestClient) -> None:
+    _append(client, 3)
+    _publish(client)
+    tlog = client.app.state.tlog  # type: ignore[attr-defined]
+    check = tlog.checkpoint_check()
+    assert check.ok and check.detail["checkpoint_size"] == 3 == check.detail["tree_size"]
+    assert tlog.witness_check().ok
+    text = client.get("/metrics").text
+    assert "veriros_log_checkpoint_size 3.0" in text and "veriros_log_tree_size 3.0" in text
+
+
+def test_an_unreachable_witness_is_counted_and_fails_readiness(settings: Settings) -> None:
+    from app.main import create_app
+    from app.transparency.note import ALG_COSIGNATURE_V1, Signer
+
+    witness = Signer.generate("witness.example/w1", ALG_COSIGNATURE_V1)
+    app = create_app(settings.model_copy(update={"witnesses": f"http://127.0.0.1:9 {witness.verifier.vkey}"}))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        _append(c, 2)
+        _publish(c)
+        check = c.app.state.tlog.witness_check()  # type: ignore[attr-defined]
+        assert not check.ok and check.detail["witness_refusals"] >= 1
+        assert 'veriros_witness_refusals_total{kind="error",witness="witness.example/w1"}' in c.get("/metrics").text
+        assert c.get("/v1/log/checkpoint").status_code == 200  # the CA keeps publishing without the witness
