@@ -6,6 +6,7 @@ from fastapi import APIRouter, Query, Request
 from starlette.responses import Response
 
 from app.api.responses import JSONResponse
+from app.api.schemas import ErrorResponse
 from app.transparency import service
 
 router = APIRouter(prefix="/v1/log", tags=["transparency log"])
@@ -16,9 +17,11 @@ PARTIAL = "public, max-age=60"
 MUTABLE = "no-cache"
 TEXT = "text/plain; charset=utf-8"
 OCTETS = "application/octet-stream"
+ERR_404 = {"model": ErrorResponse, "description": "not in the published tree, or no checkpoint yet"}
+ERR_422 = {"model": ErrorResponse, "description": "malformed path or parameter (the answer names it)"}
 
 
-@router.get("/checkpoint", response_class=Response, responses={200: {"content": {TEXT: {}}}})
+@router.get("/checkpoint", response_class=Response, responses={200: {"content": {TEXT: {}}}, 404: ERR_404})
 def get_checkpoint(request: Request) -> Response:
     """The latest signed checkpoint (C2SP tlog-checkpoint) with the witness cosignatures obtained."""
     with request.app.state.read_engine.connect() as conn:
@@ -33,7 +36,8 @@ def get_key(request: Request) -> Response:
                     headers={"Cache-Control": "public, max-age=300"})
 
 
-@router.get("/tile/{path:path}", response_class=Response, responses={200: {"content": {OCTETS: {}}}})
+@router.get("/tile/{path:path}", response_class=Response,
+            responses={200: {"content": {OCTETS: {}}}, 404: ERR_404, 422: ERR_422})
 def get_tile(request: Request, path: str) -> Response:
     """A hash tile `tile/<L>/<N>[.p/<W>]` or an entry bundle `tile/entries/<N>[.p/<W>]`."""
     with request.app.state.read_engine.connect() as conn:
@@ -42,14 +46,14 @@ def get_tile(request: Request, path: str) -> Response:
                     headers={"Cache-Control": IMMUTABLE if answer.full else PARTIAL})
 
 
-@router.get("/proof/inclusion")
+@router.get("/proof/inclusion", responses={404: ERR_404, 422: ERR_422})
 def get_inclusion(request: Request, index: str | None = Query(None), size: str | None = Query(None)) -> Response:
     """`{"index", "size", "hashes": [base64...]}`: RFC 9162 inclusion proof of leaf `index` (ledger seq index+1)."""
     with request.app.state.read_engine.connect() as conn:
         return JSONResponse(service.inclusion(conn, index, size), headers={"Cache-Control": IMMUTABLE})
 
 
-@router.get("/proof/consistency")
+@router.get("/proof/consistency", responses={404: ERR_404, 422: ERR_422})
 def get_consistency(request: Request, from_: str | None = Query(None, alias="from"),
                     to: str | None = Query(None)) -> Response:
     """`{"from", "to", "hashes": [base64...]}`: RFC 9162 consistency proof between two tree sizes."""
