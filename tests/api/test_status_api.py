@@ -56,7 +56,7 @@ def test_status_is_signed_with_the_same_fields(client: TestClient, auth: Any) ->
     assert r.status_code == 200
     st = r.json()
     assert set(st) == {"certificate_id", "status", "reason", "property_id", "since", "evaluated_through",
-                       "produced_at", "next_update", "jws"}
+                       "produced_at", "next_update", "log", "jws"}  # log: SPEC §13
     assert (st["certificate_id"], st["status"], st["reason"], st["property_id"]) == (cert["id"], "valid", None, None)
     produced = datetime.fromisoformat(st["produced_at"])
     assert datetime.fromisoformat(st["next_update"]) - produced == timedelta(seconds=60)
