@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import threading
 import time
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +54,7 @@ def _wait_port(port: int, proc: subprocess.Popen[bytes]) -> None:
 
 
 def _db_state(db: Path) -> tuple[int, int, list[tuple[int, bytes]]]:
-    with sqlite3.connect(db) as c:
+    with closing(sqlite3.connect(db)) as c:
         head = c.execute("SELECT COALESCE(MAX(seq), 0) FROM ledger_entries").fetchone()[0]
         idx, width = c.execute("SELECT idx, length(hashes) / 32 FROM tlog_tiles WHERE level = 0 "
                                "ORDER BY idx DESC LIMIT 1").fetchone()

@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import time
 from collections.abc import Iterator
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +53,7 @@ class WitnessProcess:
         return int(r.text.split("\n")[1])
 
     def refusals(self) -> list[tuple[int, str]]:
-        with sqlite3.connect(self.data_dir / "witness.db") as c:
+        with closing(sqlite3.connect(self.data_dir / "witness.db")) as c:
             return [(int(s), str(r)) for s, r in c.execute("SELECT status, reason FROM refusals ORDER BY id")]
 
     def stop(self) -> None:
@@ -84,7 +85,7 @@ def admit(srv: Server, n: int = 1) -> None:
 
 
 def head(srv: Server) -> int:
-    with sqlite3.connect(srv.data_dir / "veriros.db") as c:
+    with closing(sqlite3.connect(srv.data_dir / "veriros.db")) as c:
         return int(c.execute("SELECT COALESCE(MAX(seq), 0) FROM ledger_entries").fetchone()[0])
 
 
