@@ -106,8 +106,14 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
         extras: list[Any] = []
         app.state.ledger = Ledger(app.state.engine, app.state.read_engine, clock=clock)
         extras.append(app.state.ledger)
+        from app.transparency.service import TransparencyLog  # the Merkle log: key, checkpointer, witnesses
+
+        app.state.tlog = TransparencyLog.from_settings(settings, app.state.engine, app.state.read_engine,
+                                                       metrics.registry).start(app.state.ledger.on_append)
+        extras.append(app.state.tlog)
+        app.state.ready_checks = [*getattr(app.state, "ready_checks", []), *app.state.tlog.ready_checks()]
         app.state.lifecycle = Lifecycle(app.state.engine, app.state.read_engine, keystore, app.state.ledger,
-                                        settings, clock=clock)
+                                        settings, clock=clock, log_proofs=app.state.tlog.proofs)
         if run_worker:  # the policy worker (a lease keeps one active per database)
             app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
                                             listeners=app.state.ledger.listeners, clock=clock,
@@ -131,6 +137,9 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
     for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
               ledger.router, tokens.router, health.router):
         app.include_router(r)
+    from app.api.routes import log as log_routes  # transparency log read API (public)
+
+    app.include_router(log_routes.router)
     from app.ui.routes import install as install_dashboard  # the dashboard at /ui/ (SPEC §15)
     install_dashboard(app)
     docs_ui.install(app)

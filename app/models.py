@@ -54,3 +54,6 @@ class IdempotencyRecord(SQLModel, table=True):
     response_body: str = Field(sa_type=Text)
     location: str | None = None
     created_at: datetime
+
+
+from app.transparency import models as _transparency_tables  # noqa: E402,F401  (registered with the CA's own)

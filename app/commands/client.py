@@ -214,6 +214,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
         human(args, f"INVALID: {exc.message}")
         machine(args, answer)
         return EXIT_VERIFY_FAILED
+    from app.transparency.cli import check_verify_log  # the transparency-log proof the document carries
+
+    if (code := check_verify_log(args, Path(args.file).read_text(), summary)) != 0:
+        return code
     summary.pop("payload", None)
     answer["summary"] = summary
     kind = summary["kind"]
@@ -552,6 +556,9 @@ def register(sub: Any) -> None:
                    help="also fetch and verify the certificate's signed status (exit 5 when revoked or expired); "
                         "implied by --server")
     client_args(p, token=False)
+    from app.transparency.cli import add_verify_arguments  # --log-key, --witness, --min-witnesses
+
+    add_verify_arguments(p)
     p.set_defaults(func=cmd_verify)
 
     cert = sub.add_parser("cert", help="certificates: list, show, status, revoke, recertify")
