@@ -30,14 +30,19 @@ from app.transparency.tiles import HASH_SIZE, TILE_HEIGHT, TILE_WIDTH, TileRef, 
 FULL_TILE_BYTES = TILE_WIDTH * HASH_SIZE
 _CATCH_UP_CHUNK = 5000
 
-_SIZE = "SELECT size FROM tlog_state WHERE id = 1"
-_SET_SIZE = "UPDATE tlog_state SET size = ? WHERE id = 1"
+_SIZE = "SELECT idx, length(hashes) FROM tlog_tiles WHERE level = 0 ORDER BY idx DESC LIMIT 1"
 _TILE = "SELECT hashes FROM tlog_tiles WHERE level = ? AND idx = ?"
 _UPSERT = ("INSERT INTO tlog_tiles (level, idx, hashes) VALUES (?, ?, ?) "
            "ON CONFLICT (level, idx) DO UPDATE SET hashes = excluded.hashes")
 _LEDGER_RANGE = ("SELECT seq, kind, certificate_id, body, recorded_at FROM ledger_entries "
                  "WHERE seq > ? AND seq <= ? ORDER BY seq")
 _LEDGER_HEAD = "SELECT MAX(seq) FROM ledger_entries"
+_ADMITTED = ("INSERT INTO tlog_certificate_entries (certificate_id, admission_seq, status_seq) VALUES (?, ?, ?) "
+             "ON CONFLICT (certificate_id) DO UPDATE SET admission_seq = excluded.admission_seq, "
+             "status_seq = excluded.status_seq")
+_STATUS_SET = ("INSERT INTO tlog_certificate_entries (certificate_id, admission_seq, status_seq) VALUES (?, NULL, ?) "
+               "ON CONFLICT (certificate_id) DO UPDATE SET status_seq = excluded.status_seq")
+STATUS_KINDS = ("status", "revocation")
 
 
 def _sql(conn: Connection, sql: str) -> str:
@@ -58,8 +63,9 @@ class TreeError(RuntimeError):
 
 
 def tree_size(conn: Connection) -> int:
-    """Number of leaves in the stored tree."""
-    return int(_run(conn, _SIZE).scalar_one())
+    """Number of leaves in the stored tree (read off the rightmost level-0 tile: no counter row to rewrite)."""
+    row = _run(conn, _SIZE).fetchone()
+    return 0 if row is None else int(row[0]) * TILE_WIDTH + int(row[1]) // HASH_SIZE
 
 
 def leaf_data(seq: int, kind: str, certificate_id: str | None, body_text: str, recorded_at: str) -> bytes:
@@ -85,6 +91,24 @@ def append_entries(conn: Connection, entries: Sequence[LedgerEntry]) -> None:
         if size != first_index:
             raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
     append_leaf_hashes(conn, first_index, hashes, edge=edge)
+    note_certificate_entries(conn, [(e.seq, e.kind, e.certificate_id) for e in entries])
+
+
+def note_certificate_entries(conn: Connection, entries: Sequence[tuple[int, str, str | None]]) -> None:
+    """Remember each certificate's admission entry and the entry behind its current status (seq, kind, id)."""
+    admitted = [(cid, seq, seq) for seq, kind, cid in entries if kind == "admission" and cid is not None]
+    changed = [(cid, seq) for seq, kind, cid in entries if kind in STATUS_KINDS and cid is not None]
+    if admitted:
+        _run(conn, _ADMITTED, admitted)
+    if changed:
+        _run(conn, _STATUS_SET, changed)
+
+
+def certificate_entries(conn: Connection, certificate_id: str) -> tuple[int | None, int] | None:
+    """(admission seq, seq of the entry behind the current status) of a certificate, or None if unknown."""
+    row = _run(conn, "SELECT admission_seq, status_seq FROM tlog_certificate_entries WHERE certificate_id = ?",
+               (certificate_id,)).fetchone()
+    return None if row is None else (None if row[0] is None else int(row[0]), int(row[1]))
 
 
 def catch_up(conn: Connection, upto: int | None = None) -> int:
@@ -98,6 +122,7 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
         if len(rows) != stop - size or (rows and rows[0][0] != size + 1):
             raise TreeError(f"ledger entries {size + 1}..{stop} are not all present")
         append_leaf_hashes(conn, size, [merkle.leaf_hash(leaf_data(*r)) for r in rows])
+        note_certificate_entries(conn, [(r[0], r[1], r[2]) for r in rows])
         size = stop
     return size
 
@@ -152,7 +177,6 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, 
         level += 1
     _run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
-    _run(conn, _SET_SIZE, (new_size,))
     _EDGES.stage(conn, new_size, tiles)
     return new_size
 
@@ -208,6 +232,12 @@ class _EdgeCache:
 _EDGES = _EdgeCache()
 
 
+def clear_caches() -> None:
+    """Forget every remembered tile and edge (after the database was changed behind this process's back)."""
+    _EDGES.clear()
+    _FULL_TILES.clear()
+
+
 class _TileCache:
     """Full tiles never change: keep recently used ones in memory, per database, with the hash levels between
     tile levels (levels[r] = the tile's subtree hashes r levels up; levels[0] is the tile itself)."""
@@ -223,6 +253,10 @@ class _TileCache:
             if v is not None:
                 self._d.move_to_end(key)
             return v
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
 
     def put(self, key: tuple[str, int, int], value: list[bytes]) -> None:
         with self._lock:
