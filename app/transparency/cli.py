@@ -164,11 +164,18 @@ def check_verify_log(args: argparse.Namespace, text: str, summary: dict[str, Any
             doc = None
     raw_payload = summary.get("payload")
     payload: dict[str, Any] = raw_payload if isinstance(raw_payload, dict) else {}
+    outer = None
+    if isinstance(doc, dict):
+        outer = doc.get("log")
+        if outer is None and isinstance(doc.get("certificate"), dict):
+            outer = doc["certificate"].get("log")
     log = payload.get("log")
-    if log is None and isinstance(doc, dict):
-        log = doc.get("log")
-        if log is None and isinstance(doc.get("certificate"), dict):
-            log = doc["certificate"].get("log")
+    if log is not None and outer is not None and outer != log:
+        # Readers look at the JSON beside the signature: a copy that differs from the signed one is a forgery.
+        print(f"INVALID: the log proof in {args.file} differs from the one inside the signed document")
+        return 4
+    if log is None:
+        log = outer
     if not args.log_key:
         if args.witness or args.min_witnesses:
             return _err("--witness and --min-witnesses need --log-key", 2)
