@@ -52,15 +52,13 @@ def build(data_dir: Path, size: int) -> None:
     """Fill a data directory with `size` ledger entries (admissions, evidence, the worker's status changes)."""
     from decimal import Decimal
 
-    from sqlmodel import Session
-
-    from app import admission, jsonio
-    from app.api.routes.common import gate_options
-    from app.api.schemas import AdmissionRequest
+    from app import jsonio
+    from app.certificates.schemas import AdmissionRequest
+    from app.certificates.service import Lifecycle
     from app.certs.keys import KeyStore
     from app.config import Settings
     from app.db import make_engine, upgrade
-    from app.ledger import service
+    from app.ledger.core import Ledger
     from app.ledger.repository import head
     from app.policy.worker import PolicyWorker
 
@@ -70,14 +68,14 @@ def build(data_dir: Path, size: int) -> None:
     w, r = make_engine(settings.database_url), make_engine(settings.database_url, begin="DEFERRED")
     ks = KeyStore(data_dir)
     ks.ensure()
+    ledger = Ledger(w, r)
+    lifecycle = Lifecycle(w, r, ks, ledger, settings)
     certs: list[dict[str, Any]] = []
-    with Session(w) as s:
-        for i in range(CERTS):
-            req = {"robot_id": f"amr-{i}", "mission_id": f"bench-{i}", "jobs": [
-                {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], "policy": {"k": 3, "delta_rev_s": 10**6}}
-            ans = admission.admit(s, ks, AdmissionRequest.model_validate(req), max_jobs=10,
-                                  opts=gate_options(settings), ca_name="bench")
-            certs.append(jsonio.loads(jsonio.dumps(ans.body))["certificate"])
+    for i in range(CERTS):
+        req = {"robot_id": f"amr-{i}", "mission_id": f"bench-{i}", "jobs": [
+            {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], "policy": {"k": 3, "delta_rev_s": 10**6}}
+        out = lifecycle.admit(AdmissionRequest.model_validate(req))
+        certs.append(jsonio.loads(jsonio.dumps(out.document))["certificate"])
     worker = PolicyWorker(w, r)
     seqs = [0] * CERTS
     b = 0
@@ -95,7 +93,7 @@ def build(data_dir: Path, size: int) -> None:
             rob = "0" if seqs[i] % 250 == 0 else "5"
             tuples.append({"seq": seqs[i], "t": Decimal(seqs[i]) / 100, "property_id": "leg_deadlines",
                            "job_id": "leg-1", "robustness": Decimal(rob), "pta_hash": cert["payload"]["pta"]["hash"]})
-        service.post_evidence(w, r, cert["id"], "robot", f"amr-{i}", {"tuples": tuples})
+        ledger.post_evidence(cert["id"], "robot", f"amr-{i}", {"tuples": tuples})
         b += 1
     worker.drain(timeout=3600)
     worker.stop()

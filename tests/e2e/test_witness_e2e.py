@@ -75,12 +75,15 @@ def start_ca(data_dir: Path, witness: WitnessProcess) -> Server:
                                  "VERIROS_CHECKPOINT_INTERVAL_MS": "50"}).start()
 
 
-def admit(srv: Server, n: int = 1) -> None:
+def admit(srv: Server, n: int = 1) -> int:
+    """`n` admissions (one ledger entry each); returns the ledger size after them."""
+    before = head(srv)
     with srv.client(srv.token("fleet")) as c:
         for _ in range(n):
             r = c.post("/v1/admissions", content=json.dumps({"robot_id": "amr-1", "jobs": [
                 {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}), headers={"Content-Type": "application/json"})
             assert r.status_code == 201, r.text
+    return wait_for("the admissions in the ledger", lambda: (h := head(srv)) >= before + n and h)
 
 
 def head(srv: Server) -> int:
@@ -95,13 +98,13 @@ def served(srv: Server, log_key: str, witness: WitnessProcess) -> tuple[int, boo
     return cp.size, opened.verified_by(Verifier.parse(witness.vkey))
 
 
-def wait_for(what: str, check: Any, timeout: float = 60) -> Any:
+def wait_for(what: str, check: Any, timeout: float = 60, show: Any = None) -> Any:
     deadline = time.monotonic() + timeout
     while True:
         got = check()
         if got:
             return got
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        assert time.monotonic() < deadline, f"timed out waiting for {what}" + (f"; last seen {show()}" if show else "")
         time.sleep(0.05)
 
 
@@ -136,17 +139,16 @@ def test_a_witness_refuses_the_ca_after_its_database_is_replaced_by_an_older_cop
     origin = log_key.split("+")[0]
     srv = start_ca(ca_dir, witness)
     try:
-        admit(srv)
-        n1 = head(srv)
+        n1 = admit(srv)
         wait_for("the first cosigned checkpoint", lambda: served(srv, log_key, witness) == (n1, True))
     finally:
         srv.stop()
     copy_db(ca_dir, tmp_path / "backup")  # the operator's (or an attacker's) older copy
     srv = start_ca(ca_dir, witness)
     try:
-        admit(srv, 3)
-        n2 = head(srv)
-        wait_for("the later cosigned checkpoint", lambda: served(srv, log_key, witness) == (n2, True))
+        n2 = admit(srv, 3)
+        wait_for("the later cosigned checkpoint", lambda: served(srv, log_key, witness) == (n2, True),
+                 show=lambda: (n2, served(srv, log_key, witness), head(srv)))
     finally:
         srv.stop()
     assert witness.size(origin) == n2 > n1
@@ -155,8 +157,7 @@ def test_a_witness_refuses_the_ca_after_its_database_is_replaced_by_an_older_cop
     srv = start_ca(ca_dir, witness)
     try:
         assert head(srv) == n1
-        admit(srv)  # the rolled-back CA still issues...
-        n3 = head(srv)
+        n3 = admit(srv)  # the rolled-back CA still issues...
         assert n1 < n3 < n2
         wait_for("the refusal to be counted", lambda: refusal_count(srv) >= 1)
         size, cosigned = wait_for("the new checkpoint", lambda: (s := served(srv, log_key, witness))[0] == n3 and s)
@@ -171,8 +172,7 @@ def test_a_witness_refuses_a_forked_tree(setup: tuple[Path, str, WitnessProcess]
     origin = log_key.split("+")[0]
     srv = start_ca(ca_dir, witness)
     try:
-        admit(srv)
-        n1 = head(srv)
+        n1 = admit(srv)
         wait_for("the first cosigned checkpoint", lambda: served(srv, log_key, witness) == (n1, True))
     finally:
         srv.stop()
@@ -180,15 +180,14 @@ def test_a_witness_refuses_a_forked_tree(setup: tuple[Path, str, WitnessProcess]
     shutil.copytree(ca_dir, clone, ignore=shutil.ignore_patterns("*.log"))
     srv = start_ca(ca_dir, witness)
     try:
-        admit(srv)
-        n2 = head(srv)
-        wait_for("the original's cosigned growth", lambda: served(srv, log_key, witness) == (n2, True))
+        n2 = admit(srv)
+        wait_for("the original's cosigned growth", lambda: served(srv, log_key, witness) == (n2, True),
+                 show=lambda: (n2, served(srv, log_key, witness), head(srv)))
     finally:
         srv.stop()
     fork = start_ca(clone, witness)
     try:
-        admit(fork, 3)  # larger than the original, so the witness must check a proof
-        n3 = head(fork)
+        n3 = admit(fork, 3)  # larger than the original, so the witness must check a proof
         assert n3 > n2
         wait_for("the fork's refusal", lambda: any(s == 422 for s, _ in witness.refusals()))
         assert served(fork, log_key, witness) == (n3, False)
