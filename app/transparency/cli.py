@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -147,15 +148,32 @@ def add_verify_arguments(p: argparse.ArgumentParser) -> None:
                    help="require cosignatures from at least K of the --witness keys (default 0)")
 
 
-def check_verify_log(args: argparse.Namespace, text: str, summary: dict[str, Any]) -> int:
-    """After `veriros verify` checked the signature: check the `log` proof. 0 when it holds (or there is
-    nothing to check), 4 when it fails (printed as INVALID), 2 for options that cannot apply."""
+@dataclass(frozen=True)
+class LogProofCheck:
+    """The outcome of checking a document's log proof: exit code (0, 2 usage, 1 error, 4 failed), what to tell
+    the user (None when there is nothing to say), and the check's summary when it passed."""
+
+    code: int
+    message: str | None = None
+    result: dict[str, Any] | None = None
+    note: str | None = None
+
+
+def verify_log_proof(args: argparse.Namespace, summary: dict[str, Any], text: str | None = None) -> LogProofCheck:
+    """The `log` proof of the document `veriros verify` just checked (`summary` with its `payload`), under
+    `--log-key`, `--witness`, `--min-witnesses`. `text` is the file's content (read from `args.file` if None).
+    Prints nothing, so any front end can report it its own way."""
     import json
 
     from app.errors import VerificationFailed
     from app.transparency.monitor import MonitorError, parse_log_key, parse_witness_key
     from app.transparency.offline import check_log
 
+    if text is None:
+        try:
+            text = Path(args.file).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            return LogProofCheck(1, f"cannot read {args.file}: {exc}")
     doc: Any = None
     if text.lstrip().startswith("{"):
         try:
@@ -172,46 +190,56 @@ def check_verify_log(args: argparse.Namespace, text: str, summary: dict[str, Any
     log = payload.get("log")
     if log is not None and outer is not None and outer != log:
         # Readers look at the JSON beside the signature: a copy that differs from the signed one is a forgery.
-        print(f"INVALID: the log proof in {args.file} differs from the one inside the signed document")
-        return 4
+        return LogProofCheck(4, f"the log proof in {args.file} differs from the one inside the signed document")
     if log is None:
         log = outer
     if not args.log_key:
         if args.witness or args.min_witnesses:
-            return _err("--witness and --min-witnesses need --log-key", 2)
-        if log is not None:
-            print("veriros: note: the log proof was not checked; give --log-key", file=sys.stderr)
-        return 0
+            return LogProofCheck(2, "--witness and --min-witnesses need --log-key")
+        return LogProofCheck(0, note="the log proof was not checked; give --log-key" if log is not None else None)
     if args.min_witnesses > len(args.witness):
-        return _err(f"--min-witnesses {args.min_witnesses} needs at least that many --witness keys", 2)
+        return LogProofCheck(2, f"--min-witnesses {args.min_witnesses} needs at least that many --witness keys")
     try:
         log_key = parse_log_key(read_key_arg(args.log_key))
         witnesses = [parse_witness_key(read_key_arg(w)) for w in args.witness]
     except MonitorError as exc:
-        return _err(exc.message)
+        return LogProofCheck(1, exc.message)
     except OSError as exc:
-        return _err(f"cannot read {exc.filename}: {exc.strerror}")
+        return LogProofCheck(1, f"cannot read {exc.filename}: {exc.strerror}")
     kind = summary.get("kind")
+    if kind not in ("status", "certificate"):
+        return LogProofCheck(2, f"a {kind} carries no log proof; --log-key applies to status documents and "
+                                "certificates")
     if log is None:
-        print(f"INVALID: {args.file} carries no log proof (--log-key was given)")
-        return 4
+        return LogProofCheck(4, f"{args.file} carries no log proof (--log-key was given)")
     try:
         if kind == "status":
             result = check_log(log, log_key, witnesses=witnesses, min_witnesses=args.min_witnesses,
                                certificate_id=payload.get("certificate_id"), status=payload)
-        elif kind == "certificate":
+        else:
             jws = None
             if isinstance(doc, dict):
                 jws = doc.get("jws") or (doc.get("certificate") or {}).get("jws")
             result = check_log(log, log_key, witnesses=witnesses, min_witnesses=args.min_witnesses,
                                certificate_id=summary.get("certificate_id"), certificate_jws=jws)
-        else:
-            return _err(f"a {kind} carries no log proof; --log-key applies to status documents and certificates", 2)
     except VerificationFailed as exc:
-        print(f"INVALID: {exc.message}")
-        return 4
-    summary["log"] = result
-    return 0
+        return LogProofCheck(4, exc.message)
+    return LogProofCheck(0, result=result)
+
+
+def check_verify_log(args: argparse.Namespace, text: str, summary: dict[str, Any]) -> int:
+    """`verify_log_proof` for the plain-text `veriros verify`: prints INVALID or the error, adds `log` to the
+    summary when the proof holds; returns the exit code."""
+    check = verify_log_proof(args, summary, text)
+    if check.note:
+        print(f"veriros: note: {check.note}", file=sys.stderr)
+    if check.code == 4:
+        print(f"INVALID: {check.message}")
+    elif check.code:
+        return _err(check.message or "the log proof could not be checked", check.code)
+    if check.result is not None:
+        summary["log"] = check.result
+    return check.code
 
 
 # ---------------------------------------------------------------------------------------------------- register
