@@ -11,7 +11,8 @@ Timed, in the same run, each as a separate `veriros log verify` process against 
 * baseline: a process fetching every entry bundle the same way (4 requests in flight) and doing nothing
   else: the HTTP floor any tlog-tiles monitor pays, so the ratio shows what the checks themselves cost.
 
-Usage: .venv/bin/python bench/bench_logverify.py [--quick] [--size N]
+Usage: .venv/bin/python bench/bench_logverify.py [--quick] [--size N] [--data DIR]
+(--data keeps the built data directory in DIR and reuses it on the next run, to repeat the timings.)
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from tests.e2e.conftest import VERIROS, Server  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 SIZE = int(sys.argv[sys.argv.index("--size") + 1]) if "--size" in sys.argv else (100_000 if QUICK else 1_000_000)
+DATA = Path(sys.argv[sys.argv.index("--data") + 1]) if "--data" in sys.argv else None
 CERTS = 10
 BATCH = 1000
 
@@ -109,10 +111,11 @@ def timed(args: list[str]) -> tuple[float, subprocess.CompletedProcess[str]]:
 
 def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-logverify-") as tmp:
-        data = Path(tmp) / "ca"
-        t0 = time.perf_counter()
-        build(data, SIZE)
-        print(f"built {SIZE:,} entries in {time.perf_counter() - t0:.1f} s", flush=True)
+        data = DATA or Path(tmp) / "ca"
+        if not (data / "veriros.db").exists():
+            t0 = time.perf_counter()
+            build(data, SIZE)
+            print(f"built {SIZE:,} entries in {time.perf_counter() - t0:.1f} s", flush=True)
         srv = Server(data).start()
         try:
             auditor = srv.token("auditor")

@@ -250,6 +250,11 @@ class LogClient:
         self._auth = {"Authorization": f"Bearer {token}"} if token else {}
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="veriros-monitor")
 
+    @property
+    def has_token(self) -> bool:
+        """Whether requests that need an auditor can be made."""
+        return bool(self._auth)
+
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
         self._http.close()
@@ -593,7 +598,7 @@ class Monitor:
 
     def _compare_chain(self, size: int, head: bytes, result: MonitorResult) -> None:
         """With an auditor token, the CA's stored §6 chain at the checkpoint's size must be the recomputed one."""
-        if size == 0 or not self.client._auth:
+        if size == 0 or not self.client.has_token:
             if size:
                 result.notes.append("the §6 chain was recomputed from the log; give an auditor token to compare "
                                     "it with the CA's stored chain")
