@@ -23,7 +23,6 @@ import base64
 import json
 import os
 import secrets
-import threading
 from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -32,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import orjson
 
 from app.certs.jws import TYP_CERT, verify_token
 from app.errors import VerificationFailed, VerirosError
@@ -91,7 +91,7 @@ def parse_bundle(data: bytes, expected: int) -> list[bytes]:
     return out
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Leaf:
     """A leaf read back as a ledger entry (`body` parsed, numbers as the JSON text has them)."""
 
@@ -107,35 +107,37 @@ _REWRITTEN = ("the entry the log serves does not hash to the leaf in its hash ti
               "after it was logged")
 _TAIL = ',"certificate_id":'
 _FIELDS = frozenset({"body", "certificate_id", "kind", "recorded_at", "seq"})
-_dumps_sorted = json.JSONEncoder(ensure_ascii=False, sort_keys=True, separators=(",", ":"), allow_nan=False,
-                                 check_circular=False).encode
 
 
-class _Floats(threading.local):
-    seen = False
+_NESTED = (dict, list, float)
 
 
-_floats = _Floats()
+def _has_float(obj: Any) -> bool:
+    """Does a parsed JSON value hold a non-integer number anywhere? (Flat objects, the usual evidence body,
+    are answered by one pass over their values.)"""
+    if type(obj) is dict and not any(type(v) in _NESTED for v in obj.values()):
+        return False
+    stack = [obj]
+    while stack:
+        o = stack.pop()
+        if isinstance(o, float):
+            return True
+        if isinstance(o, dict):
+            stack.extend(o.values())
+        elif isinstance(o, list):
+            stack.extend(o)
+    return False
 
 
-def _float(text: str) -> float:
-    _floats.seen = True
-    return float(text)
-
-
-# One decoder for every leaf; it notes (per thread) whether a non-integer number was read.
-_decode = json.JSONDecoder(parse_float=_float).decode
-
-
-def _canonical(body: Any, body_text: str, has_float: bool) -> bool:
-    """Is `body_text` exactly the RFC 8785 text of `body`? Sorted compact JSON is RFC 8785 when the text is ASCII
-    and holds no non-integer number (floats need ECMAScript formatting, non-ASCII keys UTF-16 order): use
-    that, and the full canonicaliser only for the rest."""
-    if not has_float and body_text.isascii():
+def _canonical(body: Any, body_text: str, body_bytes: bytes) -> bool:
+    """Is `body_text` exactly the RFC 8785 text of `body`? For ASCII text without non-integer numbers, sorted
+    compact JSON (orjson writes it byte for byte as the stdlib encoder does) is RFC 8785: floats need ECMAScript
+    formatting and non-ASCII keys UTF-16 order, so those take the full canonicaliser."""
+    if body_text.isascii() and not _has_float(body):
         try:
-            return bool(_dumps_sorted(body) == body_text)
-        except (TypeError, ValueError):
-            return False
+            return bool(orjson.dumps(body, option=orjson.OPT_SORT_KEYS) == body_bytes)
+        except (TypeError, orjson.JSONEncodeError):
+            pass  # e.g. an integer beyond 64 bits: the canonicaliser decides
     try:
         return canonical_body(body) == body_text
     except CanonicalError:
@@ -146,8 +148,10 @@ def parse_leaf(data: bytes, seq: int) -> Leaf:
     """Read a leaf as the §6 entry it must be, in exactly the RFC 8785 bytes the chain hashes (or BadEntry)."""
     try:
         text = data.decode("utf-8")
-        _floats.seen = False
-        entry = _decode(text)
+        try:
+            entry = orjson.loads(data)
+        except orjson.JSONDecodeError:
+            entry = json.loads(text)  # what orjson refuses (integers beyond 64 bits, NaN) still gets judged
     except (UnicodeDecodeError, ValueError):
         raise BadEntry(seq, "the leaf is not a ledger entry (not UTF-8 JSON)") from None
     if not isinstance(entry, dict) or entry.keys() != _FIELDS:
@@ -160,8 +164,10 @@ def parse_leaf(data: bytes, seq: int) -> Leaf:
     # The fixed fields follow the body, and no string value can hold an unescaped quote: the last
     # occurrence of the certificate_id key is the real one.
     cut = text.rfind(_TAIL)
-    body_text = text[8:cut] if text.startswith('{"body":') and cut > 8 else ""
-    if not _canonical(entry["body"], body_text, _floats.seen) or entry_bytes(seq, kind, cid, body_text, recorded_at) != data:
+    ok = text.startswith('{"body":') and cut > 8
+    body_text = text[8:cut] if ok else ""
+    if not ok or not _canonical(entry["body"], body_text, data[8:8 + len(body_text.encode("utf-8"))]) \
+            or entry_bytes(seq, kind, cid, body_text, recorded_at) != data:
         raise BadEntry(seq, "the leaf is not the RFC 8785 form of its entry, so it is not what the chain hashes")
     return Leaf(seq, kind, cid, body_text, recorded_at, entry["body"])
 

@@ -8,11 +8,14 @@ the way a rewrite, a rollback, a fork or a lying worker would.
 from __future__ import annotations
 
 import base64
+import json
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.ledger.hashing import canonical_body, entry_bytes
 from app.transparency.monitor import (
@@ -314,3 +317,26 @@ def test_state_files_round_trip(tmp_path: Path, log_key: Signer) -> None:
         MonitorState.load(tmp_path / "bad")
     assert MonitorState.load(tmp_path / "none") is None
     assert base64.b64encode(back.root)  # type: ignore[union-attr]
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**53) + 1, 2**53 - 1) | st.text(max_size=8)
+    # (integral doubles from 2^53 up are written as integers RFC 8785 cannot hold; bodies never carry them)
+    | st.floats(allow_nan=False, allow_infinity=False).filter(lambda f: not (f.is_integer() and abs(f) >= 2**53)),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=8)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.text(max_size=4), _json_values, max_size=4))
+def test_the_fast_canonical_check_agrees_with_rfc8785(body: dict[str, Any]) -> None:
+    canonical = canonical_body(body)
+    leaf = entry_bytes(1, "evidence", "c", canonical, "2026-01-01T00:00:00.000000Z")
+    assert parse_leaf(leaf, 1).body_text == canonical
+    other = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    leaf = entry_bytes(1, "evidence", "c", other, "2026-01-01T00:00:00.000000Z")
+    if other == canonical:
+        assert parse_leaf(leaf, 1).body_text == other
+    else:
+        with pytest.raises(BadEntry, match="RFC 8785"):
+            parse_leaf(leaf, 1)
