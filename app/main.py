@@ -131,7 +131,8 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
                                         settings, clock=clock, log_proofs=app.state.tlog.proofs)
         if run_worker:  # the policy worker (a lease keeps one active per database)
             app.state.worker = PolicyWorker(app.state.engine, app.state.read_engine, poll_s=settings.worker_poll_s,
-                                            listeners=app.state.ledger.listeners).start()
+                                            listeners=app.state.ledger.listeners, clock=clock,
+                                            facts=app.state.ledger.cert_facts).start()
             extras.append(app.state.worker)
         try:
             yield
