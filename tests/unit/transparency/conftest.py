@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterator
 from decimal import Decimal
 from typing import Any
@@ -34,10 +33,7 @@ def _leg(cert: dict[str, Any], seq: int, robustness: str) -> dict[str, Any]:
 
 
 def _wait(c: TestClient, cert_id: str, seq: int) -> None:
-    deadline = time.monotonic() + 10
-    while c.get(f"/v1/certificates/{cert_id}/status").json()["evaluated_through"] < seq:
-        assert time.monotonic() < deadline, "the worker did not catch up"
-        time.sleep(0.01)
+    assert c.app.state.worker.wait_for(seq), "the worker did not catch up"  # type: ignore[attr-defined]
 
 
 @pytest.fixture(scope="module")
