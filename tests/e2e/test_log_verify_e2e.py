@@ -7,13 +7,26 @@ import hashlib
 import json
 import sqlite3
 import time
+from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from app import jsonio
 from app.ledger.hashing import GENESIS_HASH, canonical_body, chain_hash, entry_bytes
 from tests.e2e.conftest import Server
+
+
+@pytest.fixture
+def own_server(tmp_path: Path) -> Iterator[Server]:
+    """A server of this test's own: the first test rewrites its database."""
+    srv = Server(tmp_path / "ca").start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]
 
@@ -73,7 +86,9 @@ def _rewrite(db: Path, seq: int, change: dict[str, Any]) -> None:
             prev = h
 
 
-def test_log_verify_audits_a_real_ca_and_finds_a_rewritten_entry_at_its_seq(server: Server, tmp_path: Path) -> None:
+def test_log_verify_audits_a_real_ca_and_finds_a_rewritten_entry_at_its_seq(own_server: Server,
+                                                                           tmp_path: Path) -> None:
+    server = own_server
     auditor, head = _populate(server)
     state = tmp_path / "monitor.json"
     code, result, err = _verify(server, "--token", auditor, "--state", str(state))
@@ -104,7 +119,8 @@ def test_log_verify_audits_a_real_ca_and_finds_a_rewritten_entry_at_its_seq(serv
     assert hashlib.sha256(state.read_bytes()).hexdigest()  # the state file is kept for the next run
 
 
-def test_log_verify_without_a_token_asks_for_one_or_no_replay(server: Server) -> None:
+def test_log_verify_without_a_token_asks_for_one_or_no_replay(own_server: Server) -> None:
+    server = own_server
     _populate(server)
     out = server.cli("log", "verify", "--server", server.url)
     assert out.returncode == 1 and "auditor token" in out.stderr and "Traceback" not in out.stderr

@@ -78,7 +78,7 @@ def start_ca(data_dir: Path, witness: WitnessProcess) -> Server:
 def admit(srv: Server, n: int = 1) -> int:
     """`n` admissions (one ledger entry each); returns the ledger size after them."""
     before = head(srv)
-    with srv.client(srv.token("fleet")) as c:
+    with srv.client(srv.cli_token("fleet")) as c:
         for _ in range(n):
             r = c.post("/v1/admissions", content=json.dumps({"robot_id": "amr-1", "jobs": [
                 {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}), headers={"Content-Type": "application/json"})
