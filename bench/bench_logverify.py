@@ -11,7 +11,8 @@ Timed, in the same run, each as a separate `veriros log verify` process against 
 * baseline: a process fetching every entry bundle the same way (4 requests in flight) and doing nothing
   else: the HTTP floor any tlog-tiles monitor pays, so the ratio shows what the checks themselves cost.
 
-Usage: .venv/bin/python bench/bench_logverify.py [--quick] [--size N]
+Usage: .venv/bin/python bench/bench_logverify.py [--quick] [--size N] [--data DIR]
+(--data keeps the built data directory in DIR and reuses it on the next run, to repeat the timings.)
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from tests.e2e.conftest import VERIROS, Server  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 SIZE = int(sys.argv[sys.argv.index("--size") + 1]) if "--size" in sys.argv else (100_000 if QUICK else 1_000_000)
+DATA = Path(sys.argv[sys.argv.index("--data") + 1]) if "--data" in sys.argv else None
 CERTS = 10
 BATCH = 1000
 
@@ -52,15 +54,13 @@ def build(data_dir: Path, size: int) -> None:
     """Fill a data directory with `size` ledger entries (admissions, evidence, the worker's status changes)."""
     from decimal import Decimal
 
-    from sqlmodel import Session
-
-    from app import admission, jsonio
-    from app.api.routes.common import gate_options
-    from app.api.schemas import AdmissionRequest
+    from app import jsonio
+    from app.certificates.schemas import AdmissionRequest
+    from app.certificates.service import Lifecycle
     from app.certs.keys import KeyStore
     from app.config import Settings
     from app.db import make_engine, upgrade
-    from app.ledger import service
+    from app.ledger.core import Ledger
     from app.ledger.repository import head
     from app.policy.worker import PolicyWorker
 
@@ -70,14 +70,14 @@ def build(data_dir: Path, size: int) -> None:
     w, r = make_engine(settings.database_url), make_engine(settings.database_url, begin="DEFERRED")
     ks = KeyStore(data_dir)
     ks.ensure()
+    ledger = Ledger(w, r)
+    lifecycle = Lifecycle(w, r, ks, ledger, settings)
     certs: list[dict[str, Any]] = []
-    with Session(w) as s:
-        for i in range(CERTS):
-            req = {"robot_id": f"amr-{i}", "mission_id": f"bench-{i}", "jobs": [
-                {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], "policy": {"k": 3, "delta_rev_s": 10**6}}
-            ans = admission.admit(s, ks, AdmissionRequest.model_validate(req), max_jobs=10,
-                                  opts=gate_options(settings), ca_name="bench")
-            certs.append(jsonio.loads(jsonio.dumps(ans.body))["certificate"])
+    for i in range(CERTS):
+        req = {"robot_id": f"amr-{i}", "mission_id": f"bench-{i}", "jobs": [
+            {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}], "policy": {"k": 3, "delta_rev_s": 10**6}}
+        out = lifecycle.admit(AdmissionRequest.model_validate(req))
+        certs.append(jsonio.loads(jsonio.dumps(out.document))["certificate"])
     worker = PolicyWorker(w, r)
     seqs = [0] * CERTS
     b = 0
@@ -95,7 +95,7 @@ def build(data_dir: Path, size: int) -> None:
             rob = "0" if seqs[i] % 250 == 0 else "5"
             tuples.append({"seq": seqs[i], "t": Decimal(seqs[i]) / 100, "property_id": "leg_deadlines",
                            "job_id": "leg-1", "robustness": Decimal(rob), "pta_hash": cert["payload"]["pta"]["hash"]})
-        service.post_evidence(w, r, cert["id"], "robot", f"amr-{i}", {"tuples": tuples})
+        ledger.post_evidence(cert["id"], "robot", f"amr-{i}", {"tuples": tuples})
         b += 1
     worker.drain(timeout=3600)
     worker.stop()
@@ -111,10 +111,11 @@ def timed(args: list[str]) -> tuple[float, subprocess.CompletedProcess[str]]:
 
 def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-logverify-") as tmp:
-        data = Path(tmp) / "ca"
-        t0 = time.perf_counter()
-        build(data, SIZE)
-        print(f"built {SIZE:,} entries in {time.perf_counter() - t0:.1f} s", flush=True)
+        data = DATA or Path(tmp) / "ca"
+        if not (data / "veriros.db").exists():
+            t0 = time.perf_counter()
+            build(data, SIZE)
+            print(f"built {SIZE:,} entries in {time.perf_counter() - t0:.1f} s", flush=True)
         srv = Server(data).start()
         try:
             auditor = srv.token("auditor")

@@ -214,12 +214,22 @@ def cmd_verify(args: argparse.Namespace) -> int:
         human(args, f"INVALID: {exc.message}")
         machine(args, answer)
         return EXIT_VERIFY_FAILED
-    from app.transparency.cli import check_verify_log  # the transparency-log proof the document carries
+    from app.transparency.cli import verify_log_proof  # the transparency-log proof the document carries
 
-    if (code := check_verify_log(args, Path(args.file).read_text(), summary)) != 0:
-        return code
+    log_check = verify_log_proof(args, summary)
+    if log_check.note:
+        human(args, f"note: {log_check.note}")
+    if log_check.code == EXIT_VERIFY_FAILED:
+        answer.update(result="invalid", reason=log_check.message)
+        human(args, f"INVALID: {log_check.message}")
+        machine(args, answer)
+        return EXIT_VERIFY_FAILED
+    if log_check.code:
+        raise CommandError(log_check.message or "the log proof could not be checked", log_check.code)
     summary.pop("payload", None)
     answer["summary"] = summary
+    if log_check.result is not None:
+        answer["log"] = log_check.result
     kind = summary["kind"]
     if expired:
         answer["result"] = "expired"
