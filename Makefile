@@ -6,10 +6,12 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test lint bench soak clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml clients/ros_bridge/pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# the robot bridge is its own distribution; after the server so an older install's script does not shadow it
+	$(BIN)/python -m pip install --quiet -e './clients/ros_bridge[ros]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -554,7 +554,7 @@ def options_from_args(args: argparse.Namespace) -> Options:
         deadlines = [number(v, f"--deadlines[{i}]", nonnegative=True) for i, v in enumerate(args.deadlines.split(","))]
     config = None
     if args.config:
-        from clients.ros_bridge.confighash import config_sha256
+        from veriros_bridge.confighash import config_sha256
 
         try:
             config = config_sha256(args.config)

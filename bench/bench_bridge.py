@@ -28,12 +28,12 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from clients.ros_bridge import runner
-from clients.ros_bridge.adapters import BagSource, source_id
-from clients.ros_bridge.client import CAClient
-from clients.ros_bridge.engine import CertificateView, EvidenceEngine
-from clients.ros_bridge.spool import Spool
-from clients.ros_bridge.synth import BagWriter
+from veriros_bridge import runner
+from veriros_bridge.adapters import BagSource, source_id
+from veriros_bridge.client import CAClient
+from veriros_bridge.engine import CertificateView, EvidenceEngine
+from veriros_bridge.spool import Spool
+from veriros_bridge.synth import BagWriter
 from tests.e2e.conftest import Server
 
 QUICK = "--quick" in sys.argv

@@ -1,7 +1,7 @@
 """The bridge's streaming STL monitor against RTAMT's online monitor (SPEC §10: >= 100x at a 1 000-sample window).
 
 Same process, same formulas, same samples: RTAMT 0.4's discrete-time online interpreter on its pastified
-formula (O(window) per sample) next to `clients.ros_bridge.monitor.StreamingMonitor` (monotonic deques, O(1)
+formula (O(window) per sample) next to `veriros_bridge.monitor.StreamingMonitor` (monotonic deques, O(1)
 amortized). Every output of both is compared (they must be identical floats) and, once per formula, against
 RTAMT's offline evaluation delayed by the horizon. Reported: samples/s of each and the ratio.
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from clients.ros_bridge.monitor import RTAMT, STREAMING, compile_monitor, rtamt_offline
+from veriros_bridge.monitor import RTAMT, STREAMING, compile_monitor, rtamt_offline
 
 QUICK = "--quick" in sys.argv
 S = 1_000_000_000

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from clients.ros_bridge.cli import main
-from clients.ros_bridge.confighash import config_sha256, manifest
-from clients.ros_bridge.errors import BridgeError
+from veriros_bridge.cli import main
+from veriros_bridge.confighash import config_sha256, manifest
+from veriros_bridge.errors import BridgeError
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from clients.ros_bridge.synth import BagWriter
+from veriros_bridge.synth import BagWriter
 from tests.conftest import CASES
 from tests.e2e.conftest import Server, server  # noqa: F401 - the fixture
 

@@ -9,9 +9,9 @@ from typing import Any
 
 import pytest
 
-from clients.ros_bridge.engine import CertificateView, EvidenceEngine, _decimal_text
-from clients.ros_bridge.errors import BridgeError
-from clients.ros_bridge.events import DEFAULT_EVENT_MAP, compile_path, parse_ref, resolve_event_map
+from veriros_bridge.engine import CertificateView, EvidenceEngine, _decimal_text
+from veriros_bridge.errors import BridgeError
+from veriros_bridge.events import DEFAULT_EVENT_MAP, compile_path, parse_ref, resolve_event_map
 from tests.conftest import CASES
 
 S = 1_000_000_000

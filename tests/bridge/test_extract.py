@@ -14,7 +14,7 @@ import pytest
 from app.certs.canonical import pta_hash
 from app.cli import main as veriros_main
 from app.extract import ExtractError, Limits, Options, build_request, load_route, motion_bound, parse_route
-from clients.ros_bridge.synth import BagWriter, default_message, register_msg, typestore_humble
+from veriros_bridge.synth import BagWriter, default_message, register_msg, typestore_humble
 
 D = Decimal
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from clients.ros_bridge.errors import StlError
-from clients.ros_bridge.monitor import RTAMT, STREAMING, compile_monitor, plan_of, rtamt_offline
+from veriros_bridge.errors import StlError
+from veriros_bridge.monitor import RTAMT, STREAMING, compile_monitor, plan_of, rtamt_offline
 
 SIGNALS = ("x", "y")
 S = 1_000_000_000

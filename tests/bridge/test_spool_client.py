@@ -4,6 +4,7 @@ against httpx.MockTransport."""
 from __future__ import annotations
 
 import json
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -13,11 +14,11 @@ from typing import Any
 import httpx
 import pytest
 
-from clients.ros_bridge import runner
-from clients.ros_bridge.client import Backoff, CAClient, Transient, with_retries
-from clients.ros_bridge.engine import CertificateView, Evidence, EvidenceEngine
-from clients.ros_bridge.errors import GaveUp, ServerRefused, SpoolError
-from clients.ros_bridge.spool import Spool
+from veriros_bridge import runner
+from veriros_bridge.client import Backoff, CAClient, Transient, with_retries
+from veriros_bridge.engine import CertificateView, Evidence, EvidenceEngine
+from veriros_bridge.errors import GaveUp, ServerRefused, SpoolError
+from veriros_bridge.spool import Spool
 from tests.bridge.test_events_engine import payload
 
 S = 1_000_000_000
@@ -194,9 +195,11 @@ def test_the_certificate_is_verified_before_use_and_cached(tmp_path: Path) -> No
         assert sp.cached_certificate() is None
 
 
-def test_cli_live_without_ros2_and_pending(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from clients.ros_bridge.cli import main
+def test_cli_live_without_ros2_and_pending(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    from veriros_bridge.cli import main
 
+    monkeypatch.setitem(sys.modules, "rclpy", None)  # as on a machine without ROS 2: `import rclpy` fails
     assert main(["live", "--certificate", "cert_x", "--server", "http://127.0.0.1:9", "--spool",
                  str(tmp_path)]) == 1
     assert "live mode needs ROS 2 (rclpy)" in capsys.readouterr().err

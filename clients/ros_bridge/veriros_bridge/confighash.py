@@ -23,7 +23,7 @@ import hashlib
 from collections.abc import Iterable
 from pathlib import Path
 
-from clients.ros_bridge.errors import BridgeError
+from veriros_bridge.errors import BridgeError
 
 HEADER = "veriros-config/v1\n"
 

@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 import httpx
 
-from clients.ros_bridge.errors import GaveUp, ServerRefused
+from veriros_bridge.errors import GaveUp, ServerRefused
 
 log = logging.getLogger("veriros.bridge")
 T = TypeVar("T")

@@ -27,10 +27,10 @@ from decimal import ROUND_FLOOR, Decimal
 from fractions import Fraction
 from typing import Any, NamedTuple
 
-from app.numbers import EXACT, canonical_text, scaled_text
-from clients.ros_bridge import monitor as stl
-from clients.ros_bridge.errors import BridgeError
-from clients.ros_bridge.events import LEG_DONE, MISSION_START, TRIAL, Binding, FieldRef, parse_ref, resolve_event_map
+from veriros_bridge.decimals import EXACT, canonical_text, scaled_text
+from veriros_bridge import monitor as stl
+from veriros_bridge.errors import BridgeError
+from veriros_bridge.events import LEG_DONE, MISSION_START, TRIAL, Binding, FieldRef, parse_ref, resolve_event_map
 
 MAX_ROBUSTNESS = 999_999_999_999  # SPEC §1: numbers below 10^12 in magnitude
 MAX_DIGITS = 18
@@ -244,6 +244,8 @@ class EvidenceEngine:
                 self.stats.unknown_legs += 1
         elif b.label == TRIAL:
             ok = b.ref.get(msg)
+            if getattr(ok, "dtype", None) is not None and ok.dtype.kind == "b":
+                ok = bool(ok)  # rosbags gives the elements of a bool[N] field as numpy.bool_
             if not isinstance(ok, (bool, int)):
                 raise BridgeError(f"trial on {b.ref.topic}: field {b.ref.path!r} is not a bool")
             counters = ',"counters":{"failures":' + ("0" if ok else "1") + ',"trials":1}'

@@ -26,10 +26,10 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
-from clients.ros_bridge.engine import Evidence
-from clients.ros_bridge.errors import SpoolError
+from veriros_bridge.engine import Evidence
+from veriros_bridge.errors import SpoolError
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -115,7 +115,7 @@ class Spool:
             self._db.close()
         self._release_lock()
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> "Spool":
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -8,6 +8,6 @@ from a rosbag2 recording (`.db3` or `.mcap`, read with `rosbags`) or from live R
 (`adapters`, imported only when used).
 """
 
-from clients.ros_bridge.errors import BridgeError
+from veriros_bridge.errors import BridgeError
 
 __all__ = ["BridgeError"]

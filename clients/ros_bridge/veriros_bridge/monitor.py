@@ -43,7 +43,7 @@ from decimal import Decimal
 from fractions import Fraction
 from typing import Any, Protocol
 
-from clients.ros_bridge.errors import StlError
+from veriros_bridge.errors import StlError
 
 STREAMING = "streaming"
 RTAMT = "rtamt"

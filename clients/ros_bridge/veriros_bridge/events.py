@@ -25,7 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from clients.ros_bridge.errors import BridgeError
+from veriros_bridge.errors import BridgeError
 
 MISSION_START = "mission_start"
 LEG_DONE = "leg_done"

@@ -1,16 +1,21 @@
-"""The `veriros-bridge` command (SPEC §9).
+"""The `veriros-bridge` command (SPEC §9, §12).
 
-    veriros-bridge replay BAG --server URL --token TOKEN --certificate ID [--spool DIR] [--give-up-after S]
-    veriros-bridge live --server URL --token TOKEN --certificate ID [--spool DIR]        (needs ROS 2)
-    veriros-bridge fetch --server URL --token TOKEN --certificate ID [--spool DIR]       (cache it for later)
+    veriros-bridge replay BAG --server URL --token-file FILE --certificate ID [--spool DIR] [--give-up-after S]
+    veriros-bridge live --server URL --token-file FILE --certificate ID [--spool DIR]    (needs ROS 2)
+    veriros-bridge fetch --server URL --token-file FILE --certificate ID [--spool DIR]   (cache it for later)
     veriros-bridge pending --certificate ID [--spool DIR]                                (what is unsent)
     veriros-bridge config-hash FILE...
 
-Exit codes: 0 every tuple acknowledged (live: stopped and drained), 1 error (bad recording, certificate that
-does not verify, ...), 2 usage, 3 the CA refused a batch (4xx; the tuples stay spooled), 4 gave up after
---give-up-after seconds without an acknowledgement, or stopped by SIGTERM/SIGINT before the spool drained
-(the tuples stay spooled). `replay` and `live` print a JSON summary on stdout (produced, acknowledged,
-duplicates, left_in_spool, ledger_head, ...).
+The token comes from --token-file FILE (or $VERIROS_TOKEN_FILE), which keeps it out of process lists, else
+from --token / $VERIROS_TOKEN.
+
+Exit codes: 0 every tuple acknowledged (live: stopped and drained) and the certificate not revoked or
+expired at the end, 1 error (bad recording, a replay that could not read every message, a certificate that
+does not verify, a wrongly named message type, ...), 2 usage, 3 the CA refused a batch (4xx; the tuples stay
+spooled), 4 gave up after --give-up-after seconds without an acknowledgement, or stopped by SIGTERM/SIGINT
+before the spool drained within --drain-timeout (the tuples stay spooled), 5 every tuple was acknowledged
+but the certificate's verified status at the end is revoked or expired. `replay` and `live` print one JSON
+line on stdout (ok, produced, acknowledged, duplicates, left_in_spool, ledger_head, status, reason, ...).
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from clients.ros_bridge.errors import BridgeError
+from veriros_bridge.errors import BridgeError
 
 log = logging.getLogger("veriros.bridge")
 DEFAULT_SERVER = "http://127.0.0.1:8080"
@@ -35,7 +40,10 @@ DEFAULT_SERVER = "http://127.0.0.1:8080"
 def _common(p: argparse.ArgumentParser, *, server: bool = True) -> None:
     if server:
         p.add_argument("--server", default=os.environ.get("VERIROS_SERVER", DEFAULT_SERVER), help="CA base URL")
-        p.add_argument("--token", default=os.environ.get("VERIROS_TOKEN"), help="robot token (or $VERIROS_TOKEN)")
+        p.add_argument("--token", default=os.environ.get("VERIROS_TOKEN"),
+                       help="robot token (or $VERIROS_TOKEN); prefer --token-file, which ps cannot show")
+        p.add_argument("--token-file", default=os.environ.get("VERIROS_TOKEN_FILE"), metavar="FILE",
+                       help="file holding the robot token (or $VERIROS_TOKEN_FILE); wins over --token")
     p.add_argument("--certificate", required=True, metavar="ID", help="certificate id (cert_...)")
     p.add_argument("--spool", default=os.environ.get("VERIROS_SPOOL_DIR", "veriros-spool"), metavar="DIR",
                    help="spool directory (default: $VERIROS_SPOOL_DIR, else ./veriros-spool)")
@@ -79,6 +87,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mission time 0 is the first message, not a mission_start event")
     p.add_argument("--drain-timeout", type=float, default=10.0,
                    help="seconds to keep sending after a stop signal (default 10)")
+    p.add_argument("--status-period", type=float, default=5.0, metavar="SECONDS",
+                   help="publish /veriros/status at least this often (default 5; also on every change)")
+    p.add_argument("--status-poll", type=float, default=1.0, metavar="SECONDS",
+                   help="how often to fetch the signed status from the CA (default 1)")
+    p.add_argument("--no-status", action="store_true", help="do not publish /veriros/status")
+    p.add_argument("--message-type", action="append", default=[], metavar="TOPIC=TYPE",
+                   help="the message type of a topic (pkg/msg/Name), checked against the graph")
+    p.add_argument("--discovery-period", type=float, default=0.5, metavar="SECONDS",
+                   help="how often to look for topics that appeared (default 0.5)")
     p.set_defaults(func=cmd_live)
 
     p = sub.add_parser("fetch", help="fetch and verify the certificate into the spool (for offline starts)")
@@ -120,7 +137,7 @@ def _periods(values: list[str]) -> tuple[Fraction, dict[str, Fraction]]:
 
 
 def _config_hash(args: argparse.Namespace, bound: str | None) -> str | None:
-    from clients.ros_bridge.confighash import config_sha256
+    from veriros_bridge.confighash import config_sha256
 
     if args.config and args.config_sha256:
         raise BridgeError("give --config or --config-sha256, not both")
@@ -141,15 +158,32 @@ def _config_hash(args: argparse.Namespace, bound: str | None) -> str | None:
     return own
 
 
-def _client(args: argparse.Namespace) -> Any:
-    from clients.ros_bridge.client import CAClient
+def _token(args: argparse.Namespace) -> str | None:
+    """--token-file (or $VERIROS_TOKEN_FILE) first, then --token / $VERIROS_TOKEN."""
+    path = getattr(args, "token_file", None)
+    if path:
+        try:
+            text = Path(path).read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BridgeError(f"--token-file {path}: cannot read it: {getattr(exc, 'strerror', None) or exc}") \
+                from None
+        if not text or any(ch.isspace() for ch in text):
+            raise BridgeError(f"--token-file {path}: expected one token on one line")
+        return text
+    token: str | None = getattr(args, "token", None)
+    return token
 
-    return CAClient(args.server, args.token)
+
+def _client(args: argparse.Namespace) -> Any:
+    from veriros_bridge.client import CAClient
+
+    return CAClient(args.server, _token(args))
 
 
 def _certificate(args: argparse.Namespace, spool: Any, client: Any) -> Any:
-    from clients.ros_bridge.client import Backoff
-    from clients.ros_bridge.runner import load_certificate
+    """The verified certificate view and the JWKS it verified with."""
+    from veriros_bridge.client import Backoff
+    from veriros_bridge.runner import load_verified_certificate
 
     jws = jwks = None
     if getattr(args, "certificate_file", None) or getattr(args, "jwks", None):
@@ -160,22 +194,57 @@ def _certificate(args: argparse.Namespace, spool: Any, client: Any) -> Any:
             jwks = json.loads(Path(args.jwks).read_text())
         except (OSError, ValueError) as exc:
             raise BridgeError(f"cannot read the certificate or JWKS file: {exc}") from None
-    return load_certificate(client, spool, args.certificate, backoff=Backoff(),
-                            give_up_after=getattr(args, "give_up_after", None), jws=jws, jwks=jwks)
+    return load_verified_certificate(client, spool, args.certificate, backoff=Backoff(),
+                                     give_up_after=getattr(args, "give_up_after", None), jws=jws, jwks=jwks)
 
 
 def _stop_event() -> threading.Event:
+    """SIGINT and SIGTERM set the returned event (the run then stops producing and drains the spool)."""
     stop = threading.Event()
 
-    def handler(_sig: int, _frame: Any) -> None:
+    def handler(sig: int, _frame: Any) -> None:
+        if not stop.is_set():
+            log.info("%s: stopping; sending what is spooled", signal.Signals(sig).name)
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
     return stop
 
 
+def _start_status(client: Any, cert: Any, jwks: Any) -> Any:
+    """The status tracker, after warning on stderr when the certificate is revoked or superseded already."""
+    from veriros_bridge.status import StatusTracker
+
+    tracker = StatusTracker(client, cert.cert_id, jwks)
+    st = tracker.poll()
+    if st.verified and st.status in ("revoked", "expired"):
+        what = "superseded by a newer certificate" if st.reason == "superseded" else f"{st.status} ({st.reason})"
+        log.warning("certificate %s is %s: its evidence is still recorded, but it no longer vouches for "
+                    "this mission", cert.cert_id, what)
+    elif not st.verified:
+        log.warning("no verified status for %s at start: %s", cert.cert_id, st.detail)
+    return tracker
+
+
+def _final_status(result: Any, tracker: Any, timeout: float = 10.0) -> None:
+    """Wait (bounded) for the CA to evaluate the last tuple, then put its verified status into the result."""
+    head = result.ledger_head or {}
+    seq = head.get("seq") if isinstance(head, dict) else None
+    st = tracker.wait_evaluated(seq if isinstance(seq, int) else None, timeout)
+    result.final_status = st.summary()
+    if result.exit_code == 0 and st.verified and st.status in ("revoked", "expired"):
+        result.exit_code = 5
+        result.error = f"certificate {tracker.cert_id} is {st.status} ({st.reason})"
+    elif st.verified and st.status == "degraded":
+        log.warning("certificate %s is degraded (%s%s)", tracker.cert_id, st.reason,
+                    f", property {st.property_id}" if st.property_id else "")
+    elif not st.verified:
+        log.warning("could not get a verified final status: %s", st.detail)
+
+
 def _report(result: Any, spool: Any) -> int:
-    print(json.dumps(result.summary(), default=str))
+    print(json.dumps(result.summary(), default=str), flush=True)
     if result.exit_code == 0 and not result.left:
         log.info("done: %d tuples spooled this run, %d accepted, %d duplicates; spool empty",
                  result.produced, result.acknowledged, result.duplicates)
@@ -188,7 +257,7 @@ def _report(result: Any, spool: Any) -> int:
 
 
 def _engine(args: argparse.Namespace, cert: Any, *, await_mission_start: bool, origin_ns: int | None) -> Any:
-    from clients.ros_bridge.engine import EvidenceEngine
+    from veriros_bridge.engine import EvidenceEngine
 
     default, per = _periods(args.stl_period)
     unknown = sorted(set(per) - {p.id for p in cert.stl})
@@ -200,16 +269,17 @@ def _engine(args: argparse.Namespace, cert: Any, *, await_mission_start: bool, o
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from clients.ros_bridge import runner
-    from clients.ros_bridge.adapters import BagSource, source_id
-    from clients.ros_bridge.events import MISSION_START, resolve_event_map
-    from clients.ros_bridge.spool import Spool
+    from veriros_bridge import runner
+    from veriros_bridge.adapters import BagSource, source_id
+    from veriros_bridge.events import MISSION_START, resolve_event_map
+    from veriros_bridge.spool import Spool
 
     stop = _stop_event()
     with Spool(args.spool, args.certificate, sync=args.spool_sync) as spool:
         client = _client(args)
         try:
-            cert = _certificate(args, spool, client)
+            cert, jwks = _certificate(args, spool, client)
+            tracker = _start_status(client, cert, jwks)
             with BagSource(args.bag) as bag:
                 starts = {b.ref.topic for b in resolve_event_map(cert.event_map, cert.probabilistic)
                           if b.label == MISSION_START}
@@ -228,38 +298,71 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                                                      should_stop=should_stop),
                                     batch_size=args.batch_size, give_up_after=args.give_up_after,
                                     drain_timeout=5.0, stop=stop)
+            _final_status(result, tracker)
         finally:
             client.close()
         return _report(result, spool)
 
 
+def _message_types(values: list[str]) -> dict[str, str]:
+    from veriros_bridge.events import check_topic
+
+    out: dict[str, str] = {}
+    for v in values:
+        topic, sep, type_name = v.partition("=")
+        if not sep or not type_name:
+            raise BridgeError(f"--message-type {v!r}: expected TOPIC=pkg/msg/Type")
+        out[check_topic(topic, "--message-type")] = type_name
+    return out
+
+
 def cmd_live(args: argparse.Namespace) -> int:
-    from clients.ros_bridge import runner
-    from clients.ros_bridge.adapters import LiveSource, require_rclpy
-    from clients.ros_bridge.spool import Spool
+    from veriros_bridge import runner
+    from veriros_bridge.live import LiveSource, import_message_type, require_rclpy
+    from veriros_bridge.spool import Spool
+    from veriros_bridge.status import StatusPublisher
 
     require_rclpy()
+    types = _message_types(args.message_type)
+    for topic, type_name in types.items():  # a wrongly named type fails before anything is fetched
+        import_message_type(type_name, f"--message-type {topic}")
     stop = _stop_event()
     with Spool(args.spool, args.certificate, sync=args.spool_sync) as spool:
         client = _client(args)
+        status_client = _client(args)
+        publisher = None
         try:
-            cert = _certificate(args, spool, client)
+            cert, jwks = _certificate(args, spool, client)
             engine = _engine(args, cert, await_mission_start=not args.no_mission_start, origin_ns=None)
-            source = LiveSource()
-            cursor = spool.source(source.identity, source.description)
-            result = runner.run(spool, client, engine, cursor,
-                                lambda should_stop: source.messages(engine.topics, should_stop=should_stop),
-                                batch_size=args.batch_size, give_up_after=args.give_up_after,
-                                drain_timeout=args.drain_timeout, stop=stop)
+            tracker = _start_status(status_client, cert, jwks)
+            with LiveSource(discovery_s=args.discovery_period, message_types=types) as source:
+                if not args.no_status:
+                    publisher = StatusPublisher(source.node, tracker, robot_id=cert.robot_id,
+                                                period=args.status_period, poll_every=args.status_poll)
+                    publisher.start()
+                cursor = spool.source(source.identity, source.description)
+                log.info("live: waiting for %s", ", ".join(sorted(engine.topics)))
+                result = runner.run(spool, client, engine, cursor,
+                                    lambda should_stop: source.messages(engine.topics, should_stop=should_stop),
+                                    batch_size=args.batch_size, give_up_after=args.give_up_after,
+                                    drain_timeout=args.drain_timeout, stop=stop)
+                result.stats["received"] = source.received
+                _final_status(result, tracker, timeout=min(10.0, max(1.0, args.drain_timeout)))
+                if publisher is not None:
+                    publisher.stop()
+                    publisher.publish(tracker.current())  # the final word, latched for late subscribers
         finally:
+            if publisher is not None:
+                publisher.stop()
             client.close()
+            status_client.close()
         return _report(result, spool)
 
 
 def cmd_fetch(args: argparse.Namespace) -> int:
-    from clients.ros_bridge.client import Backoff, Transient
-    from clients.ros_bridge.runner import load_certificate
-    from clients.ros_bridge.spool import Spool
+    from veriros_bridge.client import Backoff, Transient
+    from veriros_bridge.runner import load_certificate
+    from veriros_bridge.spool import Spool
 
     with Spool(args.spool, args.certificate) as spool:
         client = _client(args)
@@ -282,7 +385,7 @@ def cmd_fetch(args: argparse.Namespace) -> int:
 
 
 def cmd_pending(args: argparse.Namespace) -> int:
-    from clients.ros_bridge.spool import Spool
+    from veriros_bridge.spool import Spool
 
     with Spool(args.spool, args.certificate) as spool:
         rng = spool.seq_range()
@@ -292,7 +395,7 @@ def cmd_pending(args: argparse.Namespace) -> int:
 
 
 def cmd_config_hash(args: argparse.Namespace) -> int:
-    from clients.ros_bridge.confighash import config_sha256, manifest
+    from veriros_bridge.confighash import config_sha256, manifest
 
     print(manifest(args.files), end="") if args.manifest else print(config_sha256(args.files))
     return 0

@@ -17,12 +17,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.certs.verify import verify_certificate
-from app.errors import VerificationFailed
-from clients.ros_bridge.client import Backoff, CAClient, Transient, with_retries
-from clients.ros_bridge.engine import CertificateView, Evidence, EvidenceEngine
-from clients.ros_bridge.errors import BridgeError, GaveUp, ServerRefused
-from clients.ros_bridge.spool import SourceCursor, Spool
+from veriros_bridge.client import Backoff, CAClient, Transient, with_retries
+from veriros_bridge.engine import CertificateView, Evidence, EvidenceEngine
+from veriros_bridge.errors import BridgeError, GaveUp, ServerRefused, VerificationFailed
+from veriros_bridge.spool import SourceCursor, Spool
+from veriros_bridge.verify import verify_certificate
 
 log = logging.getLogger("veriros.bridge")
 MAX_BATCH = 1000
@@ -32,7 +31,17 @@ Message = tuple[str, int, Any]
 
 def load_certificate(client: CAClient | None, spool: Spool, cert_id: str, *, backoff: Backoff,
                      give_up_after: float | None, jws: str | None = None, jwks: Any = None) -> CertificateView:
-    """The certificate, its signature checked against the CA's JWKS before anything in it is used.
+    """The certificate, verified (see `load_verified_certificate`)."""
+    return load_verified_certificate(client, spool, cert_id, backoff=backoff, give_up_after=give_up_after,
+                                     jws=jws, jwks=jwks)[0]
+
+
+def load_verified_certificate(client: CAClient | None, spool: Spool, cert_id: str, *, backoff: Backoff,
+                              give_up_after: float | None, jws: str | None = None,
+                              jwks: Any = None) -> tuple[CertificateView, Any]:
+    """The certificate and the JWKS it verified with, its signature checked before anything in it is used.
+
+    Signed statuses are later checked against the same JWKS.
 
     Order: an explicit JWS + JWKS (offline start), else the copy this spool verified before (so a bridge
     restarted while the CA is down carries on), else fetched from the CA (retried like evidence).
@@ -64,7 +73,7 @@ def load_certificate(client: CAClient | None, spool: Spool, cert_id: str, *, bac
         raise BridgeError(f"the certificate fetched for {cert_id} is {payload.get('jti')!r}")
     if now is None:
         spool.store_certificate(jws, jwks, time.time())
-    return CertificateView.from_payload(payload)
+    return CertificateView.from_payload(payload), jwks
 
 
 @dataclass
@@ -80,6 +89,7 @@ class RunResult:
     error: str | None = None
     delays_ms: list[float] = field(default_factory=list)
     stats: dict[str, Any] = field(default_factory=dict)
+    final_status: dict[str, Any] | None = None  # the certificate's verified status once the CA evaluated the run
 
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"ok": self.exit_code == 0, "produced": self.produced,
@@ -89,6 +99,8 @@ class RunResult:
             d = sorted(self.delays_ms)
             out["delay_ms"] = {"p50": round(d[len(d) // 2], 2), "p99": round(d[min(len(d) - 1, len(d) * 99 // 100)], 2),
                                "max": round(d[-1], 2)}
+        if self.final_status is not None:
+            out.update(self.final_status)
         if self.error:
             out["error"] = self.error
         out.update(self.stats)
@@ -170,10 +182,16 @@ class Producer:
         self._stamps: list[int] = []
         self._last_flush = time.monotonic()
 
-    def feed(self, messages: Iterable[Message]) -> None:
+    def feed(self, messages: Iterable[Message | None]) -> None:
+        """Evaluate and spool `messages`; a None item is an idle tick from a live source."""
         on_message = self.engine.on_message
         wall = time.time_ns
-        for topic, ts, msg in messages:
+        for item in messages:
+            if item is None:  # a live source with nothing new: still flush what waits (latency, durability)
+                if self._buffer and time.monotonic() - self._last_flush >= self.flush_s:
+                    self.flush()
+                continue
+            topic, ts, msg = item
             handled = wall()
             for ev in on_message(topic, ts, msg):
                 if self.index >= self.cursor.produced:
@@ -198,7 +216,7 @@ class Producer:
 
 
 def run(spool: Spool, client: CAClient, engine: EvidenceEngine, cursor: SourceCursor,
-        messages: Callable[[Callable[[], bool]], Iterable[Message]], *, batch_size: int = 500,
+        messages: Callable[[Callable[[], bool]], Iterable[Message | None]], *, batch_size: int = 500,
         give_up_after: float | None = None, record_delays: bool = False, drain_timeout: float | None = None,
         stop: threading.Event | None = None, backoff: Backoff | None = None) -> RunResult:
     """Produce and send concurrently; return once every tuple is acknowledged (or sending failed).

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
@@ -88,7 +88,7 @@ class BagWriter:
         self._conns: dict[str, Any] = {}
         self.count = 0
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> "BagWriter":
         self._writer.open()
         return self
 
