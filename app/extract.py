@@ -142,24 +142,77 @@ class Route:
 # ---------------------------------------------------------------- parsing (pure, over loaded data)
 
 
-def parse_pose(obj: Any, where: str) -> Pose:
-    """`[x, y(, z)]`, `{x, y(, z)}`, `{position: ...}` or `{pose: ...}` (PoseStamped, Nav2 panel)."""
+def parse_pose(obj: Any, where: str, *, position: bool = False) -> Pose:
+    """`[x, y]`, `[x, y, yaw]`, `{x, y(, z)}`, `{position: ...}` or `{pose: ...}` (PoseStamped, Nav2 panel).
+
+    A bare three-number waypoint list is `[x, y, yaw]`, as 2-D waypoint files write it (the heading does not
+    change the straight-line length). Only under `pose:`/`position:` (the Nav2 rviz panel, PoseStamped) is a
+    three-number list a position `[x, y, z]`.
+    """
     if isinstance(obj, (list, tuple)):
         if len(obj) not in (2, 3):
-            raise ExtractError(f"a pose list needs 2 or 3 numbers [x, y(, z)], got {len(obj)}", field=where)
+            raise ExtractError(f"a pose list needs 2 or 3 numbers ([x, y], [x, y, yaw], or [x, y, z] under "
+                               f"pose/position), got {len(obj)}", field=where)
         vals = [number(v, f"{where}[{i}]") for i, v in enumerate(obj)]
-        return Pose(*vals)
+        return Pose(*vals) if position else Pose(vals[0], vals[1])
     if isinstance(obj, Mapping):
         if "pose" in obj:
-            return parse_pose(obj["pose"], f"{where}.pose")
+            return parse_pose(obj["pose"], f"{where}.pose", position=True)
         if "position" in obj:
-            return parse_pose(obj["position"], f"{where}.position")
+            return parse_pose(obj["position"], f"{where}.position", position=True)
+        if "latitude" in obj or "longitude" in obj:
+            raise ExtractError("a GPS waypoint (latitude/longitude) needs the route's GPS conversion; "
+                               "give every waypoint latitude and longitude", field=where)
         for key in ("x", "y"):
             if key not in obj:
-                raise ExtractError(f"missing {key!r} (a pose is {{x, y}}, [x, y], or has a position)", field=where)
+                raise ExtractError(f"missing {key!r} (a pose is {{x, y}}, [x, y], [x, y, yaw], has a position, "
+                                   "or is a GPS waypoint with latitude and longitude)", field=where)
         return Pose(number(obj["x"], f"{where}.x"), number(obj["y"], f"{where}.y"),
                     number(obj.get("z", 0), f"{where}.z"))
     raise ExtractError(f"is not a pose (got {type(obj).__name__})", field=where)
+
+
+# WGS 84 (the GPS datum): semi-major axis and first eccentricity squared.
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def _geodetic(obj: Mapping[str, Any], where: str) -> tuple[float, float, float]:
+    lat = float(number(obj.get("latitude"), f"{where}.latitude"))
+    lon = float(number(obj.get("longitude"), f"{where}.longitude"))
+    if not -90 <= lat <= 90:
+        raise ExtractError(f"must be within [-90, 90] degrees (got {lat})", field=f"{where}.latitude")
+    if not -180 <= lon <= 180:
+        raise ExtractError(f"must be within [-180, 180] degrees (got {lon})", field=f"{where}.longitude")
+    return lat, lon, float(number(obj.get("altitude", 0), f"{where}.altitude"))
+
+
+def _ecef(lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+    phi, lam = math.radians(lat), math.radians(lon)
+    n = _WGS84_A / math.sqrt(1 - _WGS84_E2 * math.sin(phi) ** 2)
+    return ((n + alt) * math.cos(phi) * math.cos(lam), (n + alt) * math.cos(phi) * math.sin(lam),
+            (n * (1 - _WGS84_E2) + alt) * math.sin(phi))
+
+
+def gps_to_local(points: Sequence[tuple[float, float, float]],
+                 origin: tuple[float, float, float]) -> list[Pose]:
+    """GPS points as east/north/up metres in the local tangent plane at `origin` (WGS 84, ENU), to the mm.
+
+    Floating point is used for the trigonometry; the results are rounded to whole millimetres, far below
+    any GPS accuracy, and from there on everything is exact as for planar waypoints.
+    """
+    lat0, lon0 = math.radians(origin[0]), math.radians(origin[1])
+    x0, y0, z0 = _ecef(*origin)
+    out = []
+    for p in points:
+        x, y, z = _ecef(*p)
+        dx, dy, dz = x - x0, y - y0, z - z0
+        east = -math.sin(lon0) * dx + math.cos(lon0) * dy
+        north = (-math.sin(lat0) * math.cos(lon0) * dx - math.sin(lat0) * math.sin(lon0) * dy
+                 + math.cos(lat0) * dz)
+        up = math.cos(lat0) * math.cos(lon0) * dx + math.cos(lat0) * math.sin(lon0) * dy + math.sin(lat0) * dz
+        out.append(Pose(*(Decimal(round(v * 1000)).scaleb(-3) for v in (east, north, up))))
+    return out
 
 
 def _opt(obj: Mapping[str, Any], key: str, where: str, **kw: bool) -> Decimal | None:
@@ -171,6 +224,8 @@ def parse_waypoint(obj: Any, where: str) -> Waypoint:
     if not isinstance(obj, Mapping):
         return Waypoint(pose)
     ident = obj.get("id", obj.get("name"))
+    if type(ident) is int:  # `id: 3` in a waypoint file is a name, not a quantity
+        ident = str(ident)
     if ident is not None and (not isinstance(ident, str) or not ident or len(ident) > 128):
         raise ExtractError("must be a non-empty string of at most 128 characters", field=f"{where}.id")
     return Waypoint(pose, ident, _opt(obj, "dwell", where, nonnegative=True),
@@ -183,25 +238,88 @@ def _panel_order(key: str) -> tuple[int, str]:
     return (int(m.group(1)) if m else sys.maxsize, key)
 
 
+def _gps_items(items: list[tuple[str, Any]], doc: Mapping[str, Any]) -> tuple[list[tuple[str, Any]], Pose | None]:
+    """GPS waypoints (every item has latitude/longitude) -> planar {x, y, z} items in the local tangent plane.
+
+    The plane's origin is `gps_origin: {latitude, longitude(, altitude)}` when the file gives one, else the
+    first waypoint; a `start` given in GPS is converted too (a planar `start` cannot be mixed with GPS).
+    """
+    is_gps = [isinstance(v, Mapping) and ("latitude" in v or "longitude" in v) for _, v in items]
+    if not any(is_gps):
+        return items, None
+    if not all(is_gps):
+        where = items[is_gps.index(False)][0]
+        raise ExtractError("mixes GPS (latitude/longitude) and planar waypoints; use one kind", field=where)
+    points = [_geodetic(v, where) for where, v in items]
+    origin_raw = doc.get("gps_origin")
+    if origin_raw is not None and not isinstance(origin_raw, Mapping):
+        raise ExtractError("must be a mapping with latitude and longitude", field="gps_origin")
+    origin = _geodetic(origin_raw, "gps_origin") if origin_raw is not None else points[0]
+    start_raw = doc.get("start")
+    start: Pose | None = None
+    if isinstance(start_raw, Mapping) and ("latitude" in start_raw or "longitude" in start_raw):
+        start = gps_to_local([_geodetic(start_raw, "start")], origin)[0]
+    elif start_raw is not None:
+        raise ExtractError("a planar start cannot go with GPS waypoints; give it as latitude/longitude",
+                           field="start")
+    local = gps_to_local(points, origin)
+    out = []
+    for (where, v), pose in zip(items, local, strict=True):
+        item = {k: val for k, val in v.items() if k not in ("latitude", "longitude", "altitude")}
+        out.append((where, {**item, "x": pose.x, "y": pose.y, "z": pose.z}))
+    return out, start
+
+
+_PANEL_KEY = re.compile(r"^waypoint\d+$")
+
+
+def _named(name: str, value: Any) -> Any:
+    """A named location (`kitchen: [x, y, yaw]` or `kitchen: {x, y}`) as a waypoint whose id is its name."""
+    if isinstance(value, Mapping):
+        return value if "id" in value else {"id": name, **value}
+    if isinstance(value, (list, tuple)) and len(value) in (2, 3):
+        return {"id": name, "x": value[0], "y": value[1]}  # [x, y, yaw]: the heading does not move the robot
+    return value
+
+
+def _waypoint_document(doc: Any, depth: int = 0) -> Any:
+    """The mapping that holds `waypoints`/`poses`: the document itself, or inside `<node>: ros__parameters:`."""
+    if not isinstance(doc, Mapping) or "waypoints" in doc or "poses" in doc or depth > 3:
+        return doc
+    if isinstance(doc.get("ros__parameters"), Mapping):
+        return _waypoint_document(doc["ros__parameters"], depth + 1)
+    nested = [v for v in doc.values() if isinstance(v, Mapping)
+              and ("ros__parameters" in v or "waypoints" in v or "poses" in v)]
+    if len(nested) == 1:
+        return _waypoint_document(nested[0], depth + 1)
+    return doc
+
+
 def parse_route(doc: Any) -> Route:
     """A waypoint document (loaded YAML) -> Route; every error names the field."""
     if isinstance(doc, list):
         doc = {"waypoints": doc}
+    doc = _waypoint_document(doc)
     if not isinstance(doc, Mapping):
         raise ExtractError("the file must hold a mapping with `waypoints` (or a list of poses)", field="file")
     key = "waypoints" if "waypoints" in doc else "poses" if "poses" in doc else None
     if key is None:
-        raise ExtractError("missing (no `waypoints` or `poses` list)", field="waypoints")
+        raise ExtractError("missing (no `waypoints` or `poses` list, at the top or under "
+                           "`<node>: ros__parameters:`)", field="waypoints")
     raw = doc[key]
     items: list[tuple[str, Any]]
-    if isinstance(raw, Mapping):  # the Nav2 rviz panel: waypoint0, waypoint1, ...
-        items = [(f"{key}.{k}", raw[k]) for k in sorted(raw, key=lambda k: _panel_order(str(k)))]
+    if isinstance(raw, Mapping):
+        if raw and all(_PANEL_KEY.match(str(k)) for k in raw):  # the Nav2 rviz panel: waypoint0, waypoint1, ...
+            items = [(f"{key}.{k}", raw[k]) for k in sorted(raw, key=lambda k: _panel_order(str(k)))]
+        else:  # named locations, in the order the file lists them; the name is the waypoint's id
+            items = [(f"{key}.{k}", _named(str(k), v)) for k, v in raw.items()]
     elif isinstance(raw, list):
         items = [(f"{key}[{i}]", v) for i, v in enumerate(raw)]
     else:
         raise ExtractError("must be a list of poses (or the Nav2 panel's waypoint0.. mapping)", field=key)
     if not items:
         raise ExtractError("is empty: a mission needs at least one waypoint", field=key)
+    items, start_override = _gps_items(items, doc)
     waypoints = tuple(parse_waypoint(v, where) for where, v in items)
     ids = [w.id for w in waypoints if w.id is not None]
     if len(ids) != len(set(ids)):
@@ -213,7 +331,9 @@ def parse_route(doc: Any) -> Route:
         v = doc.get(name)
         if v is not None and (not isinstance(v, str) or not v):
             raise ExtractError("must be a non-empty string", field=name)
-    return Route(waypoints, parse_pose(doc["start"], "start") if doc.get("start") is not None else None,
+    start = start_override if start_override is not None else (
+        parse_pose(doc["start"], "start") if doc.get("start") is not None else None)
+    return Route(waypoints, start,
                  limits, None if doc.get("deadline") is None else number(doc["deadline"], "deadline", positive=True),
                  doc.get("robot_id"), doc.get("mission_id"), doc.get("frame_id"))
 
@@ -398,11 +518,20 @@ def build_request(route: Route, opts: Options) -> dict[str, Any]:
 
 
 def _fraction_text(f: Fraction) -> str:
-    """Squared lengths of decimal coordinates are decimals; written exactly."""
-    d = Decimal(f.numerator) / Decimal(f.denominator)
-    if Fraction(d) != f:  # cannot happen for decimal inputs; keep the hash exact regardless
-        return f"{f.numerator}/{f.denominator}"
-    return text(d)
+    """Squared lengths of decimal coordinates are decimals (the denominator divides a power of ten): exactly.
+
+    Dividing Decimals would round at the context's 28 digits, which long float32-derived coordinates exceed.
+    """
+    k, den = 0, f.denominator
+    while den % 10 == 0:
+        den //= 10
+        k += 1
+    while den % 2 == 0 or den % 5 == 0:
+        den = den // 2 if den % 2 == 0 else den // 5
+        k += 1
+    if den != 1:
+        raise ExtractError(f"internal: {f} is not a decimal", field="length_squared")
+    return text(Decimal(f.numerator * 10**k // f.denominator).scaleb(-k))
 
 
 # ---------------------------------------------------------------- files (the edge)

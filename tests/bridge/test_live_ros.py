@@ -82,12 +82,14 @@ class Graph:
         self._spin.join(5)
 
 
-def wait_for(cond: Callable[[], bool], timeout: float, what: str) -> None:
+def wait_for(cond: Callable[[], bool], timeout: float, what: str,
+             state: Callable[[], Any] | None = None) -> None:
     deadline = time.monotonic() + timeout
     while not cond():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}"
+                                 + (f"; now {state()}" if state else ""))
+        time.sleep(0.05)
 
 
 @pytest.fixture
@@ -183,8 +185,9 @@ def test_latched_start_late_topic_and_sigint(ca: Server, graph: Graph, domain: i
             m = Odometry()
             m.twist.twist.linear.x = 0.5 + i / 100
             odom.publish(m)
-        wait_for(lambda: by_property(ledger_tuples(ca, cert_id)) == {"leg_deadlines": 3, "perception": 50,
-                                                                     "speed_limit": 50}, 60, "every tuple")
+        want = {"leg_deadlines": 3, "perception": 50, "speed_limit": 50}
+        wait_for(lambda: by_property(ledger_tuples(ca, cert_id)) == want, 60, "every tuple",
+                 lambda: by_property(ledger_tuples(ca, cert_id)))
     finally:
         code, summary, err = stop_bridge(proc, signal.SIGINT)
     assert code == 0, err

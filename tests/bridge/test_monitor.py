@@ -6,7 +6,7 @@ import math
 import random
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from veriros_bridge.errors import StlError
@@ -67,13 +67,16 @@ traces = st.integers(12, 40).flatmap(lambda n: st.tuples(st.lists(VALUES, min_si
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(formulas(), traces)
+# a horizon (13 samples) longer than the trace (12): no sample gets a value online, and none is compared
+@example("always[0:1](always[3:6](always[3:6]((x <= 0))))",
+         ([float(i % 3) - 1 for i in range(12)], [0.5] * 12))
 def test_streaming_equals_rtamt_offline_delayed_by_the_horizon(formula: str, trace: tuple[list[float], list[float]]
                                                                ) -> None:
     xs, ys = trace
     online, m = run_online(formula, xs, ys, engine=STREAMING)
     ref = offline(formula, xs, ys)
     h = m.delay  # type: ignore[attr-defined]
-    assert online[h:] == ref[:len(xs) - h], formula
+    assert online[h:] == ref[:max(0, len(xs) - h)], formula
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
