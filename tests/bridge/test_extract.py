@@ -13,7 +13,7 @@ import pytest
 
 from app.certs.canonical import pta_hash
 from app.cli import main as veriros_main
-from app.extract import ExtractError, Limits, Options, build_request, load_route, motion_bound, parse_route
+from app.extract import ExtractError, Limits, Options, Pose, build_request, load_route, motion_bound, parse_route
 from veriros_bridge.synth import BagWriter, default_message, register_msg, typestore_humble
 
 D = Decimal
@@ -77,7 +77,7 @@ def test_the_nav2_panel_format_and_planned_path_lengths() -> None:
              "waypoints": {"waypoint1": {"pose": [0, 3, 0], "orientation": [0, 0, 0, 1]},
                            "waypoint0": {"pose": [3, 0, 0], "orientation": [0, 0, 0, 1]},
                            "waypoint10": {"pose": [0, 0, 0], "orientation": [0, 0, 0, 1]}}}
-    req = request(panel, limits=Limits.checked(1, 1), deadline=D(100))
+    req = request(panel, robot_id="r", limits=Limits.checked(1, 1), deadline=D(100))
     # Ordered waypoint0, waypoint1, waypoint10: 3 m, sqrt(18) m, 3 m.
     assert [leg["length_squared"] for leg in req["pta"]["route"]["legs"]] == ["9", "18", "9"]
     assert [j["wcet"] for j in req["jobs"]] == [D(4), D("5.243"), D(4)]  # sqrt(18) + 1 = 5.2426...
@@ -176,3 +176,74 @@ def test_the_cli_writes_a_request_veriros_admit_takes(tmp_path: Path, capsys: py
     assert veriros_main(["extract", str(f), "--robot-id", "r", "--max-speed", "0", "--max-accel", "1",
                          "--deadline", "9"]) == 1
     assert "limits.max_speed: must be > 0" in capsys.readouterr().err
+
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "extract.md"
+
+
+def test_the_docs_first_example_runs_as_written(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    text = DOCS.read_text()
+    yaml_block = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    command = text.split("```sh\n", 1)[1].split("```", 1)[0].splitlines()
+    extract = " ".join(line.rstrip("\\").strip() for line in command[:2])
+    (tmp_path / "route.yaml").write_text(yaml_block)
+    monkeypatch.chdir(tmp_path)
+    args = extract.split()[1:]  # after `.venv/bin/veriros`
+    assert veriros_main(args) == 0
+    req = json.loads((tmp_path / "mission.json").read_text())
+    assert [j["deadline"] for j in req["jobs"]] == [40, 70, 90]
+    assert req["jobs"][2]["id"] == "dock"
+
+
+def test_three_number_waypoint_lists_are_x_y_yaw() -> None:
+    # a route of 20 m: read as [x, y, z], the yaw values (up to 3.1 rad) would add metres that do not exist
+    req = request({"start": [0, 0], "waypoints": [[10, 0, D("1.57")], [10, 10, D("3.1")]]},
+                  robot_id="r", limits=Limits.checked(1, 1), deadline=D(100))
+    legs = req["pta"]["route"]["legs"]
+    assert [leg["length_squared"] for leg in legs] == ["100", "100"]
+    assert [leg["to"] for leg in legs] == [{"x": "10", "y": "0", "z": "0"}, {"x": "10", "y": "10", "z": "0"}]
+    under_pose = request({"start": [0, 0], "waypoints": [{"pose": [3, 4, 12]}]}, limits=Limits.checked(1, 1),
+                         robot_id="r", deadline=D(100))
+    assert under_pose["pta"]["route"]["legs"][0]["length_squared"] == "169"  # [x, y, z] under pose:
+
+
+def test_named_locations_keep_the_files_order_and_names() -> None:
+    req = request({"start": [0, 0], "waypoints": {"zulu": [1, 0, 0], "alpha": {"x": 1, "y": 1}, "mike": [0, 1]}},
+                  robot_id="r", limits=Limits.checked(1, 1), deadline=D(100))
+    assert [j["id"] for j in req["jobs"]] == ["zulu", "alpha", "mike"]
+
+
+def test_a_ros_parameter_file_with_a_nested_waypoint_list(tmp_path: Path) -> None:
+    f = tmp_path / "params.yaml"
+    f.write_text("waypoint_follower:\n  ros__parameters:\n    loop_rate: 20\n    waypoints:\n"
+                 "      - {id: 1, x: 2.0, y: 0.0}\n      - {id: 2, x: 2.0, y: 2.0}\n")
+    route = load_route(f)
+    assert [w.id for w in route.waypoints] == ["1", "2"]  # integer ids are names
+    with pytest.raises(ExtractError, match="ros__parameters"):
+        parse_route({"node": {"ros__parameters": {"loop_rate": 20}}})
+
+
+def test_gps_waypoints_in_the_local_tangent_plane() -> None:
+    # 0.001 degrees of latitude is about 111 m north; of longitude at 48 deg about 74.5 m east
+    doc = {"waypoints": [{"latitude": 48.0, "longitude": 11.0}, {"latitude": 48.001, "longitude": 11.0},
+                         {"latitude": 48.001, "longitude": 11.001}]}
+    route = parse_route(doc)
+    assert route.waypoints[0].pose == Pose(D(0), D(0), D(0))  # the plane's origin is the first waypoint
+    north, east = route.waypoints[1].pose, route.waypoints[2].pose
+    assert abs(north.x) < D("0.01") and D(111) < north.y < D(111.3)
+    assert D("74.5") < east.x < D("74.8") and abs(east.y - north.y) < D("0.01")
+    with pytest.raises(ExtractError, match="mixes GPS"):
+        parse_route({"waypoints": [{"latitude": 48.0, "longitude": 11.0}, {"x": 1, "y": 1}]})
+    with pytest.raises(ExtractError, match="latitude: must be within"):
+        parse_route({"waypoints": [{"latitude": 98.0, "longitude": 11.0}]})
+    given = parse_route({**doc, "gps_origin": {"latitude": 48.0, "longitude": 10.999}})
+    assert D(74) < given.waypoints[0].pose.x < D(75)
+
+
+def test_length_squared_of_float32_coordinates_is_a_canonical_decimal() -> None:
+    import numpy as np
+
+    x, y = float(np.float32(12.345678)), float(np.float32(-7.654321))  # 12.345678329467773, ...
+    req = request({"start": [0, 0], "waypoints": [[x, y]]}, robot_id="r", limits=Limits.checked(1, 1), deadline=D(100))
+    ls = req["pta"]["route"]["legs"][0]["length_squared"]
+    assert "/" not in ls and D(ls) == D(repr(x)) ** 2 + D(repr(y)) ** 2
