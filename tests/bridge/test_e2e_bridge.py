@@ -142,9 +142,10 @@ def test_eight_percent_perception_failures_against_a_five_percent_bound_revoke(
     perception_bag(bag, storage, trials=1000, failures_per_25=2)  # 2 in every 25 = 8 %
     out = bridge(*replay_args(bag, server, robot, cert["id"], tmp_path / "spool",
                               "--config-sha256", req["bindings"]["config_sha256"]))
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 5, out.stderr  # everything delivered, and the certificate is revoked
     s = summary(out)
-    assert s["acknowledged"] == 1000
+    assert s["acknowledged"] == 1000 and s["ok"] is False
+    assert (s["status"], s["reason"], s["status_verified"]) == ("revoked", "probabilistic", True)
     got = evidence(server, fleet, cert["id"])
     fails = sum(e["counters"]["failures"] for e in got)
     assert len(got) == 1000 and fails == 80 and all(e["counters"]["trials"] == 1 for e in got)
@@ -165,8 +166,9 @@ def test_legs_that_overrun_degrade_and_then_revoke(server: Server, tmp_path: Pat
     mcap.rename(bag)  # a bare .mcap file (no metadata.yaml) replays too
     out = bridge(*replay_args(bag, server, robot, cert["id"], tmp_path / "spool",
                               "--config-sha256", req["bindings"]["config_sha256"]))
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 5, out.stderr
     s = summary(out)
+    assert s["status"] == "revoked" and s["reason"] == "robustness" and "is revoked (robustness)" in out.stderr
     st = settled_status(server, cert["id"], s["ledger_head"]["seq"])
     assert st["status"] == "revoked" and st["reason"] == "robustness"
     assert transitions(server, cert["id"]) == ["degraded", "revoked"]

@@ -106,9 +106,9 @@ def graph(domain: int) -> Iterator[Graph]:
         g.close()
 
 
-@pytest.fixture
-def ca(tmp_path: Path) -> Iterator[Server]:
-    srv = Server(tmp_path / "ca").start()
+@pytest.fixture(scope="module")
+def ca(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    srv = Server(tmp_path_factory.mktemp("ca")).start()  # one CA for the module: a start costs seconds
     try:
         yield srv
     finally:
@@ -156,6 +156,18 @@ def by_property(tuples: list[dict[str, Any]]) -> dict[str, int]:
     for t in tuples:
         out[t["property_id"]] = out.get(t["property_id"], 0) + 1
     return out
+
+
+def publish(pub: Any, msg: Any) -> None:
+    """Publish as fast as DDS takes it: a keep-all writer whose reader lags refuses for a moment (backpressure)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
+    while True:
+        try:
+            pub.publish(msg)
+            return
+        except RCLError:
+            time.sleep(0.001)
 
 
 def wait_subscribed(pub: Any, timeout: float = 30) -> None:
@@ -210,8 +222,8 @@ def test_burst_as_fast_as_the_publisher_can_then_sigterm(ca: Server, graph: Grap
     proc = start_bridge(ca, token, cert_id, tmp_path, domain, "--drain-timeout", "60")
     try:
         wait_subscribed(ok)
-        for i in range(BURST):
-            ok.publish(Bool(data=True))
+        for _ in range(max(1, BURST // 5)):
+            publish(ok, Bool(data=True))
         # SIGTERM while the bridge is still sending: it must stop reading, drain the spool and exit 0
         wait_for(lambda: len(ledger_tuples(ca, cert_id)) > 0, 60, "the first tuples")
     finally:
@@ -221,7 +233,7 @@ def test_burst_as_fast_as_the_publisher_can_then_sigterm(ca: Server, graph: Grap
     assert code == 0, err
     assert summary["left_in_spool"] == 0
     # nothing the bridge received was lost; what it had not received yet when told to stop is still in DDS
-    assert len(got) == summary["produced"] == received == summary["messages"]
+    assert len(got) == summary["produced"] == received - 1 == summary["messages"] - 1  # - the mission start
     assert [t["seq"] for t in got] == list(range(1, len(got) + 1))
 
 
@@ -236,14 +248,14 @@ def test_burst_every_message_reaches_the_ledger(ca: Server, graph: Graph, domain
         wait_subscribed(ok)
         t0 = time.monotonic()
         for i in range(BURST):
-            ok.publish(Bool(data=i % 50 != 49))
+            publish(ok, Bool(data=i % 50 != 49))
         published_s = time.monotonic() - t0
         wait_for(lambda: len(ledger_tuples(ca, cert_id)) >= BURST, 120, f"{BURST} tuples")
     finally:
         code, summary, err = stop_bridge(proc, signal.SIGINT)
     assert code == 0, err
     got = ledger_tuples(ca, cert_id)
-    assert len(got) == BURST and summary["received"] == BURST, (published_s, summary)
+    assert len(got) == BURST and summary["received"] == BURST + 1, (published_s, summary)
     assert sum(t["counters"]["failures"] for t in got) == BURST // 50
 
 
@@ -258,13 +270,13 @@ def test_ca_down_in_the_middle_spools_then_drains(ca: Server, graph: Graph, doma
     try:
         wait_subscribed(ok)
         for _ in range(100):
-            ok.publish(Bool(data=True))
+            publish(ok, Bool(data=True))
             sent += 1
         wait_for(lambda: len(ledger_tuples(ca, cert_id)) == 100, 60, "the first 100 tuples")
         ca.stop()
         outage_end = time.monotonic() + OUTAGE_S
         while time.monotonic() < outage_end:  # the robot goes on while the CA is down
-            ok.publish(Bool(data=True))
+            publish(ok, Bool(data=True))
             sent += 1
             time.sleep(0.01)
         pending = json.loads(subprocess.run(

@@ -387,7 +387,11 @@ def cmd_fetch(args: argparse.Namespace) -> int:
 def cmd_pending(args: argparse.Namespace) -> int:
     from veriros_bridge.spool import Spool
 
-    with Spool(args.spool, args.certificate) as spool:
+    if not (Path(args.spool) / f"{args.certificate}.sqlite").exists():
+        print(json.dumps({"certificate": args.certificate, "pending": 0, "seq_range": None,
+                          "spool": str(Path(args.spool).resolve() / f"{args.certificate}.sqlite")}))
+        return 0
+    with Spool(args.spool, args.certificate, read_only=True) as spool:
         rng = spool.seq_range()
         print(json.dumps({"certificate": args.certificate, "pending": spool.count(),
                           "seq_range": list(rng) if rng else None, "spool": str(spool.path)}))

@@ -62,7 +62,7 @@ class Pending:
 class Spool:
     """The outbox of one certificate (see the module docstring). Safe to share between two threads."""
 
-    def __init__(self, directory: Path | str, cert_id: str, *, sync: str = "full") -> None:
+    def __init__(self, directory: Path | str, cert_id: str, *, sync: str = "full", read_only: bool = False) -> None:
         if not _SAFE.match(cert_id):
             raise SpoolError(f"certificate id {cert_id!r} cannot name a spool file")
         if sync not in ("full", "normal"):
@@ -74,6 +74,17 @@ class Spool:
             raise SpoolError(f"cannot create spool directory {self.directory}: {exc.strerror}") from None
         self.path = self.directory / f"{cert_id}.sqlite"
         self.cert_id = cert_id
+        self._lock = threading.Lock()
+        if read_only:  # `pending` next to a running bridge: no lock, no writes
+            self._lockfile = None
+            try:
+                self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, isolation_level=None,
+                                           check_same_thread=False, timeout=30)
+                self._db.execute("PRAGMA busy_timeout=30000")
+                self._db.execute("SELECT count(*) FROM outbox").fetchone()
+            except sqlite3.Error as exc:
+                raise SpoolError(f"cannot read spool {self.path}: {exc}") from None
+            return
         self._lockfile = self._take_lock(self.directory / f"{cert_id}.lock")
         try:
             self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False, timeout=30)
@@ -84,7 +95,6 @@ class Spool:
         except sqlite3.Error as exc:
             self._release_lock()
             raise SpoolError(f"cannot open spool {self.path}: {exc}") from None
-        self._lock = threading.Lock()
 
     # -- locking -------------------------------------------------------------------------------------------
 
