@@ -1,6 +1,6 @@
 """Server-side check of `stl` timing properties: the formula parses in RTAMT's syntax over its named signals.
 
-The robot bridge evaluates the formula (clients/ros_bridge); the CA only refuses what could never be
+The robot bridge evaluates the formula (veriros_bridge, clients/ros_bridge); the CA only refuses what could never be
 monitored, so a certificate never carries a formula its robot cannot check.
 """
 
@@ -17,7 +17,11 @@ SIGNAL_SOURCE = re.compile(r"^/[^:\s]+:[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z
 
 def check_stl(formula: str, signals: dict[str, str], where: str) -> None:
     """Raise InvalidInput (naming `where`.stl or `where`.signals) unless `formula` parses over `signals`."""
-    import rtamt  # imported lazily: antlr start-up is not free
+    try:
+        import rtamt  # imported lazily: antlr start-up is not free
+    except ImportError:  # RTAMT 0.4 does not install on Python 3.13 (its ANTLR 4.7 runtime imports typing.io)
+        raise InvalidInput("stl properties need RTAMT, which this CA's Python cannot run (use Python 3.11 or "
+                           "3.12 for the CA)", field=f"{where}.stl") from None
 
     for name, source in signals.items():
         if not SIGNAL_NAME.match(name):

@@ -95,7 +95,11 @@ def _nodes(node: Any) -> list[Any]:
 
 def _parsed_spec(formula: str, signals: Sequence[str], period_ns: int) -> Any:
     """An RTAMT discrete-time specification, parsed, with the signals declared as floats."""
-    import rtamt  # type: ignore[import-untyped]  # deferred: the ANTLR runtime is slow to import and only `stl` properties need it
+    try:
+        import rtamt  # type: ignore[import-untyped]  # deferred: the ANTLR runtime is slow to import
+    except ImportError:
+        raise StlError(f"stl property {formula!r} needs RTAMT, which is not installed here (RTAMT 0.4 does not "
+                       "install on Python 3.13; run the bridge on Python 3.10-3.12 for stl properties)") from None
 
     for name in signals:
         if not name.isidentifier():
