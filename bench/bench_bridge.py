@@ -11,7 +11,16 @@ an `stl` speed property), 400 /perception/ok (std_msgs/Bool, a probabilistic pro
 * paced: the recording replayed at its recorded rate (1 000 messages/s); delay from the moment a message is
   handled to the 202 that acknowledges its tuple (p50 / p99 / max), and the bridge's CPU use of its core.
 
-Usage: python -m bench bench_bridge   (or python bench/bench_bridge.py [--quick])
+Live (`--live`, SPEC §17: live, real DDS, mixed topics, spool on, >= 1 000 messages/s, 0 lost): a real
+`veriros serve`, `veriros-bridge live` as its own process, and a publisher node in this process (rclpy,
+Fast DDS on loopback, its own ROS domain) publishing as fast as DDS takes them, with keep-all reliable
+publishers (backpressure: a refused publish is retried): 11 /odom : 8 /perception/ok : 1 /cmd_vel
+(geometry_msgs/Twist, not mapped), after a latched mission start and the legs. Reported: messages/s from
+the first publish to the last tuple in the ledger, the bridge's message -> 202 delays (p50/p99, from the
+moment its producer handled the message), and every published mapped message counted in the ledger. The
+baseline in the same run: the same publisher to a plain counting rclpy subscriber process (DDS alone).
+
+Usage: python -m bench bench_bridge   (or python bench/bench_bridge.py [--quick] [--live])
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from veriros_bridge.client import CAClient
 from veriros_bridge.engine import CertificateView, EvidenceEngine
 from veriros_bridge.spool import Spool
 from veriros_bridge.synth import BagWriter
+
 from tests.e2e.conftest import Server
 
 QUICK = "--quick" in sys.argv
@@ -124,7 +134,158 @@ def bridge_run(srv: Server, fleet: str, robot: str, bag: Path, spool_dir: Path, 
             "stl_engine": res.stats["stl"]["speed_limit"]["engine"]}
 
 
+LIVE_MESSAGES = 4_000 if QUICK else 20_000
+_COUNTER = """
+import sys, time, rclpy
+from rclpy.qos import QoSProfile, HistoryPolicy, ReliabilityPolicy
+from std_msgs.msg import Bool
+from nav_msgs.msg import Odometry
+from geometry_msgs.msg import Twist
+rclpy.init()
+node = rclpy.create_node("veriros_bench_counter")
+qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+n = [0, None]
+def cb(_m):
+    n[0] += 1
+    if n[1] is None:
+        n[1] = time.time()
+for t, topic in ((Odometry, "/odom"), (Bool, "/perception/ok"), (Twist, "/cmd_vel")):
+    node.create_subscription(t, topic, cb, qos)
+want = int(sys.argv[1])
+deadline = time.monotonic() + 300
+while n[0] < want and time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+print(n[0], n[1], time.time(), flush=True)
+"""
+
+
+def _publish(pub: Any, msg: Any) -> None:
+    from rclpy._rclpy_pybind11 import RCLError
+
+    while True:
+        try:
+            pub.publish(msg)
+            return
+        except RCLError:  # a keep-all writer whose reader lags refuses for a moment: retry (backpressure)
+            time.sleep(0.0005)
+
+
+def _live_publish(domain: int, total: int, ready: Any, legs: bool) -> tuple[float, dict[str, int]]:
+    """Publish `total` mixed messages as fast as DDS takes them; (time of the first publish, counts)."""
+    import rclpy
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Bool, Empty, String
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node("veriros_bench_robot", context=ctx)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    start = node.create_publisher(Empty, "/veriros/mission_start", latched)
+    start.publish(Empty())
+    pubs = {"/odom": node.create_publisher(Odometry, "/odom", qos),
+            "/perception/ok": node.create_publisher(Bool, "/perception/ok", qos),
+            "/cmd_vel": node.create_publisher(Twist, "/cmd_vel", qos)}
+    leg_pub = node.create_publisher(String, "/veriros/leg_done", qos)
+    try:
+        deadline = time.monotonic() + 60
+        while not ready(pubs, leg_pub) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        counts = {t: 0 for t in pubs} | {"/veriros/leg_done": 0}
+        odom, ok, cmd = Odometry(), Bool(data=True), Twist()
+        t_first = time.time()
+        for i in range(total):
+            k = i % 20
+            if k < 11:
+                odom.twist.twist.linear.x = 0.8 + (i % 7) / 10
+                _publish(pubs["/odom"], odom)
+                counts["/odom"] += 1
+            elif k < 19:
+                _publish(pubs["/perception/ok"], ok)
+                counts["/perception/ok"] += 1
+            else:
+                _publish(pubs["/cmd_vel"], cmd)
+                counts["/cmd_vel"] += 1
+            marks = (total // 4, total // 2, 3 * total // 4)
+            if legs and i in marks:
+                _publish(leg_pub, String(data=f"leg-{marks.index(i) + 1}"))
+                counts["/veriros/leg_done"] += 1
+        time.sleep(1.0)  # let DDS deliver the tail before the node goes
+        return t_first, counts
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def live_run(srv: Server, fleet: str, robot: str, work: Path) -> dict[str, Any]:
+    """The bridge live over real DDS (see the module docstring); and the DDS-only baseline of the same run."""
+    import random
+    import signal
+
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    # baseline: the same publisher, a plain counting subscriber
+    domain = random.randrange(100, 200)
+    counter = subprocess.Popen([sys.executable, "-c", _COUNTER, str(LIVE_MESSAGES)], stdout=subprocess.PIPE,
+                               text=True, env={**env, "ROS_DOMAIN_ID": str(domain)})
+    _live_publish(domain, LIVE_MESSAGES, lambda pubs, _legs: all(p.get_subscription_count() for p in pubs.values()),
+                  legs=False)
+    got, first, last = counter.communicate(timeout=300)[0].split()
+    base_rate = int(got) / (float(last) - float(first))
+
+    with srv.client(fleet) as c:
+        r = c.post("/v1/admissions", json=mission(3600))
+        assert r.status_code == 201, r.text
+        cert_id = r.json()["certificate"]["id"]
+    token = work / "robot.token"
+    token.write_text(robot + "\n")
+    domain = random.randrange(100, 200)
+    bridge = subprocess.Popen([str(Path(sys.executable).with_name("veriros-bridge")), "live", "--server", srv.url,
+                               "--token-file", str(token), "--certificate", cert_id, "--spool", str(work / "live"),
+                               "--config-sha256", CONFIG, "--stl-period", "0.002", "--record-delays", "-q",
+                               "--drain-timeout", "120"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              env={**env, "ROS_DOMAIN_ID": str(domain)})
+    mapped = ("/odom", "/perception/ok")
+    t_first, counts = _live_publish(
+        domain, LIVE_MESSAGES,
+        lambda pubs, legs: all(pubs[t].get_subscription_count() for t in mapped) and legs.get_subscription_count(),
+        legs=True)
+    expected = counts["/odom"] + counts["/perception/ok"] + counts["/veriros/leg_done"]
+    with srv.client(fleet) as c:
+        deadline = time.monotonic() + 300
+        while True:
+            n = len(c.get(f"/v1/certificates/{cert_id}/evidence").text.splitlines())
+            if n >= expected or time.monotonic() > deadline:
+                t_last = time.time()
+                break
+            time.sleep(0.05)
+        tuples = [json.loads(line) for line in c.get(f"/v1/certificates/{cert_id}/evidence").text.splitlines()]
+    bridge.send_signal(signal.SIGINT)
+    out, err = bridge.communicate(timeout=180)
+    summary = json.loads(out.strip().splitlines()[-1])
+    by_prop: dict[str, int] = {}
+    for t in tuples:
+        by_prop[t["property_id"]] = by_prop.get(t["property_id"], 0) + 1
+    # speed_limit has a 0.1 s look-ahead window: its last 50 samples (at 2 ms) get no value yet
+    delay = summary["stl"]["speed_limit"]["delay_samples"]
+    lost = (counts["/perception/ok"] - by_prop.get("perception_fail", 0)) + \
+        (counts["/odom"] - delay - by_prop.get("speed_limit", 0)) + \
+        (counts["/veriros/leg_done"] - by_prop.get("leg_deadlines", 0))
+    published = sum(counts.values())
+    return {"published": published, "counts": counts, "ledger": by_prop, "lost": lost,
+            "exit_code": bridge.returncode, "received": summary.get("received"),
+            "messages_per_s": round(published / (t_last - t_first)),
+            "delay_ms": summary.get("delay_ms"), "baseline_dds_messages_per_s": round(base_rate),
+            "stl_delay_samples": delay}
+
+
 def main() -> None:
+    if "--live" in sys.argv:
+        main_live()
+        return
     work = Path(tempfile.mkdtemp(prefix="veriros-bench-bridge-"))
     try:
         bag = work / "mixed"
@@ -156,6 +317,29 @@ def main() -> None:
     print(json.dumps({"bench": "bridge", "seconds": SECONDS, "messages": total, "pinned": pinned,
                       "baseline_messages_per_s": round(n_base / t_base), "unpaced": fast, "paced": paced,
                       "target_met": met}))
+
+
+def main_live() -> None:
+    work = Path(tempfile.mkdtemp(prefix="veriros-bench-bridge-live-"))
+    try:
+        srv = Server(work / "ca").start()
+        try:
+            fleet, robot = srv.token("fleet"), srv.token("robot", "amr-bench")
+            live = live_run(srv, fleet, robot, work)
+        finally:
+            srv.stop()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    d = live["delay_ms"] or {}
+    print(f"live, real DDS: {live['published']} messages published ({live['counts']}), "
+          f"{live['messages_per_s']} messages/s first publish -> last tuple in the ledger; "
+          f"message -> 202 p50 {d.get('p50')} ms, p99 {d.get('p99')} ms; lost {live['lost']}; "
+          f"bridge exit {live['exit_code']}")
+    print(f"baseline (same run): DDS alone to a counting rclpy subscriber {live['baseline_dds_messages_per_s']} "
+          f"messages/s; ratio {live['messages_per_s'] / live['baseline_dds_messages_per_s']:.2f}")
+    met = live["messages_per_s"] >= 1000 and live["lost"] == 0
+    print(f"target (>= 1 000 messages/s, 0 lost): {'met' if met else 'NOT met'}")
+    print(json.dumps({"bench": "bridge-live", **live, "target_met": met}))
 
 
 if __name__ == "__main__":

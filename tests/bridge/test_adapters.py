@@ -8,11 +8,11 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-
 from veriros_bridge.adapters import BagSource
 from veriros_bridge.engine import CertificateView, EvidenceEngine
 from veriros_bridge.errors import IncompleteReplay
 from veriros_bridge.synth import BagWriter, register_msg, typestore_humble
+
 from tests.bridge.test_events_engine import payload
 
 S = 1_000_000_000

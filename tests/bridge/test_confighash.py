@@ -6,7 +6,6 @@ import hashlib
 from pathlib import Path
 
 import pytest
-
 from veriros_bridge.cli import main
 from veriros_bridge.confighash import config_sha256, manifest
 from veriros_bridge.errors import BridgeError

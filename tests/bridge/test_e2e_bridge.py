@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
 from veriros_bridge.synth import BagWriter
+
 from tests.conftest import CASES
 from tests.e2e.conftest import Server, server  # noqa: F401 - the fixture
 

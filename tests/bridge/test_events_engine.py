@@ -8,10 +8,10 @@ from types import SimpleNamespace as NS
 from typing import Any
 
 import pytest
-
 from veriros_bridge.engine import CertificateView, EvidenceEngine, _decimal_text
 from veriros_bridge.errors import BridgeError
 from veriros_bridge.events import DEFAULT_EVENT_MAP, compile_path, parse_ref, resolve_event_map
+
 from tests.conftest import CASES
 
 S = 1_000_000_000

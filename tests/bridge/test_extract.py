@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from veriros_bridge.synth import BagWriter, default_message, register_msg, typestore_humble
 
 from app.certs.canonical import pta_hash
 from app.cli import main as veriros_main
 from app.extract import ExtractError, Limits, Options, Pose, build_request, load_route, motion_bound, parse_route
-from veriros_bridge.synth import BagWriter, default_message, register_msg, typestore_humble
 
 D = Decimal
 

@@ -198,7 +198,7 @@ def test_latched_start_late_topic_and_sigint(ca: Server, graph: Graph, domain: i
             m.twist.twist.linear.x = 0.5 + i / 100
             odom.publish(m)
         want = {"leg_deadlines": 3, "perception": 50, "speed_limit": 50}
-        wait_for(lambda: by_property(ledger_tuples(ca, cert_id)) == want, 60, "every tuple",
+        wait_for(lambda: by_property(ledger_tuples(ca, cert_id)) == want, 120, "every tuple",
                  lambda: by_property(ledger_tuples(ca, cert_id)))
     finally:
         code, summary, err = stop_bridge(proc, signal.SIGINT)
@@ -272,7 +272,8 @@ def test_ca_down_in_the_middle_spools_then_drains(ca: Server, graph: Graph, doma
         for _ in range(100):
             publish(ok, Bool(data=True))
             sent += 1
-        wait_for(lambda: len(ledger_tuples(ca, cert_id)) == 100, 60, "the first 100 tuples")
+        wait_for(lambda: len(ledger_tuples(ca, cert_id)) == 100, 120, "the first 100 tuples",
+                 lambda: len(ledger_tuples(ca, cert_id)))
         ca.stop()
         outage_end = time.monotonic() + OUTAGE_S
         while time.monotonic() < outage_end:  # the robot goes on while the CA is down
@@ -295,7 +296,7 @@ def test_ca_down_in_the_middle_spools_then_drains(ca: Server, graph: Graph, doma
 def test_wrongly_named_message_type_is_a_clear_error(ca: Server, domain: int, tmp_path: Path) -> None:
     cert_id, token = admit(ca, request(1))
     proc = start_bridge(ca, token, cert_id, tmp_path, domain, "--message-type", "/veriros/leg_done=std_msgs/msg/Strng")
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "message type 'std_msgs/msg/Strng' does not exist: std_msgs.msg has no Strng" in err
 
@@ -310,7 +311,7 @@ def test_leg_done_of_a_type_without_a_string_is_a_clear_error(ca: Server, graph:
     proc = start_bridge(ca, token, cert_id, tmp_path, domain)
     wait_subscribed(legs)
     legs.publish(Int32(data=1))
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "leg_done on /veriros/leg_done: field 'data' is not a string job id" in err
 

@@ -8,7 +8,6 @@ import random
 import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
-
 from veriros_bridge.errors import StlError
 from veriros_bridge.monitor import RTAMT, STREAMING, compile_monitor, plan_of, rtamt_offline
 

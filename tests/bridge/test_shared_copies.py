@@ -16,15 +16,15 @@ import pytest
 from fastapi.testclient import TestClient
 from hypothesis import given
 from hypothesis import strategies as st
+from veriros_bridge.decimals import canonical_text, scaled_text
+from veriros_bridge.errors import VerificationFailed
+from veriros_bridge.verify import verify_certificate, verify_status
 
 from app.certs.verify import verify_certificate as server_verify_certificate
 from app.certs.verify import verify_signed_document as server_verify_document
 from app.errors import VerificationFailed as ServerVerificationFailed
 from app.numbers import canonical_text as server_canonical_text
 from app.numbers import scaled_text as server_scaled_text
-from veriros_bridge.decimals import canonical_text, scaled_text
-from veriros_bridge.errors import VerificationFailed
-from veriros_bridge.verify import verify_certificate, verify_status
 
 
 @given(st.decimals(allow_nan=False, allow_infinity=False, places=None, min_value=-10**15, max_value=10**15))

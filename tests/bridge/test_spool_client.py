@@ -13,12 +13,12 @@ from typing import Any
 
 import httpx
 import pytest
-
 from veriros_bridge import runner
 from veriros_bridge.client import Backoff, CAClient, Transient, with_retries
 from veriros_bridge.engine import CertificateView, Evidence, EvidenceEngine
 from veriros_bridge.errors import GaveUp, ServerRefused, SpoolError
 from veriros_bridge.spool import Spool
+
 from tests.bridge.test_events_engine import payload
 
 S = 1_000_000_000

@@ -64,6 +64,8 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=500, help="tuples per request (1..1000, default 500)")
     p.add_argument("--spool-sync", choices=["full", "normal"], default="full",
                    help="SQLite synchronous mode of the spool (full survives power loss; default)")
+    p.add_argument("--record-delays", action="store_true",
+                   help="report message -> 202 delays (p50/p99/max) in the summary (for benchmarks)")
     p.add_argument("--certificate-file", metavar="JWS", help="start offline from this compact JWS ...")
     p.add_argument("--jwks", metavar="FILE", help="... and this JWKS (the CA's /.well-known/jwks.json)")
 
@@ -297,7 +299,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                                     lambda should_stop: bag.messages(engine.topics, rate=args.rate,
                                                                      should_stop=should_stop),
                                     batch_size=args.batch_size, give_up_after=args.give_up_after,
-                                    drain_timeout=5.0, stop=stop)
+                                    drain_timeout=5.0, stop=stop, record_delays=args.record_delays)
             _final_status(result, tracker)
         finally:
             client.close()
@@ -343,9 +345,12 @@ def cmd_live(args: argparse.Namespace) -> int:
                 cursor = spool.source(source.identity, source.description)
                 log.info("live: waiting for %s", ", ".join(sorted(engine.topics)))
                 result = runner.run(spool, client, engine, cursor,
-                                    lambda should_stop: source.messages(engine.topics, should_stop=should_stop),
+                                    lambda should_stop: source.messages(
+                                        engine.topics, should_stop=should_stop,
+                                        first=engine.mission_start_topics if engine.await_mission_start else None),
                                     batch_size=args.batch_size, give_up_after=args.give_up_after,
-                                    drain_timeout=args.drain_timeout, stop=stop)
+                                    drain_timeout=args.drain_timeout, stop=stop,
+                                    record_delays=args.record_delays)
                 result.stats["received"] = source.received
                 _final_status(result, tracker, timeout=min(10.0, max(1.0, args.drain_timeout)))
                 if publisher is not None:

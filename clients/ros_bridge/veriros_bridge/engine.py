@@ -27,8 +27,8 @@ from decimal import ROUND_FLOOR, Decimal
 from fractions import Fraction
 from typing import Any, NamedTuple
 
-from veriros_bridge.decimals import EXACT, canonical_text, scaled_text
 from veriros_bridge import monitor as stl
+from veriros_bridge.decimals import EXACT, canonical_text, scaled_text
 from veriros_bridge.errors import BridgeError
 from veriros_bridge.events import LEG_DONE, MISSION_START, TRIAL, Binding, FieldRef, parse_ref, resolve_event_map
 

@@ -68,7 +68,7 @@ class LiveSource:
     """Messages from live ROS 2 topics (see the module docstring). Use as a context manager."""
 
     def __init__(self, node_name: str = "veriros_bridge", *, discovery_s: float = 0.5,
-                 message_types: Mapping[str, str] | None = None) -> None:
+                 message_types: Mapping[str, str] | None = None, settle_s: float = 1.0) -> None:
         require_rclpy()
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -82,6 +82,9 @@ class LiveSource:
         self._executor.add_node(self._node)
         self._inbox: list[Message] = []
         self._subscribed: dict[str, Any] = {}
+        self._subscribed_at: dict[str, float] = {}
+        self._start_seen = False
+        self.settle_s = settle_s
         self._qos_of: dict[str, tuple[Any, Any]] = {}
         self._warned_unmatched: set[str] = set()
         self._types = dict(message_types or {})
@@ -124,11 +127,15 @@ class LiveSource:
         return (ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                 DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
-    def _subscribe_new(self, topics: set[str]) -> None:
+    def _subscribe_new(self, topics: set[str], first: set[str]) -> None:
+        """Subscribe what appeared; `first` (the mission start) before everything else (see `messages`)."""
         from rclpy.qos import HistoryPolicy, QoSProfile
 
         graph = dict(self._node.get_topic_names_and_types())
-        for name in sorted(topics):
+        wanted_now = set(topics)
+        if first and not self._start_settled(first):
+            wanted_now = first & set(topics)
+        for name in sorted(wanted_now):
             if name in self._subscribed:
                 self._check_late_publishers(name)
                 continue
@@ -149,9 +156,25 @@ class LiveSource:
             reliability, durability = profile
             qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=reliability, durability=durability)
             self._subscribed[name] = self._node.create_subscription(msg_type, name, self._callback(name), qos)
+            self._subscribed_at[name] = time.monotonic()
             self._qos_of[name] = profile
             log.info("subscribed to %s (%s, %s, %s)", name, type_name, reliability.name.lower(),
                      durability.name.lower())
+
+    def _start_settled(self, first: set[str]) -> bool:
+        """True once the mission start can no longer arrive after messages of other topics.
+
+        A latched (transient-local) mission start is delivered a moment after its subscription matches; a
+        message on another topic taken before it would count as "before the mission start" and be no
+        evidence (a bridge restarted mid-mission would lose samples that way). So the other topics wait
+        until a mission start arrived, or for `settle_s` after the mission start topics were subscribed.
+        """
+        if self._start_seen:
+            return True
+        subscribed = [self._subscribed_at.get(t) for t in first]
+        if any(t is None for t in subscribed):
+            return False
+        return time.monotonic() - max(t for t in subscribed if t is not None) >= self.settle_s
 
     def _check_late_publishers(self, name: str) -> None:
         """A publisher that appeared after we subscribed and cannot match our profile is worth a warning."""
@@ -176,23 +199,32 @@ class LiveSource:
 
         return callback
 
-    def messages(self, topics: set[str], *, rate: float = 0.0,
-                 should_stop: Callable[[], bool] | None = None,
-                 ) -> Iterator[Message | None]:
-        """Yield messages on `topics` as they arrive until `should_stop()`; None when a spin brought nothing."""
+    def messages(self, topics: set[str], *, rate: float = 0.0, should_stop: Callable[[], bool] | None = None,
+                 first: set[str] | None = None) -> Iterator[Message | None]:
+        """Yield messages on `topics` as they arrive until `should_stop()`; None when a spin brought nothing.
+
+        `first` are the mission start topics: subscribed before the others (see `_start_settled`).
+        """
+        first = set(first or ())
         del rate  # live messages come at the publishers' pace
         inbox = self._inbox
         spin_once = self._executor.spin_once
         next_discovery = 0.0
+        waiting_for_start = bool(first)
         while not (should_stop is not None and should_stop()):
             now = time.monotonic()
+            if waiting_for_start and self._start_settled(first):
+                waiting_for_start = False
+                next_discovery = 0.0  # the mission start is in (or cannot be): subscribe the rest now
             if now >= next_discovery:
-                self._subscribe_new(topics)
+                self._subscribe_new(topics, first)
                 next_discovery = now + self._discovery_s
             spin_once(timeout_sec=0.05)
             if inbox:
                 batch = inbox[:]
                 inbox.clear()
+                if waiting_for_start and any(t in first for t, _, _ in batch):
+                    self._start_seen = True
                 self.received += len(batch)
                 yield from batch
             else:
