@@ -182,6 +182,13 @@ def _as_double(obj: Any, path: str) -> Any:
                 field="pta",
             )
         return f
+    if type(obj) is int and not -_INT_LIMIT <= obj <= _INT_LIMIT:
+        # rfc8785 refuses ints past 2**53 - 1 outright, yet RFC 8785 reads the JSON text `9007199254740992`
+        # as a double like any number: hash it so when the double holds it exactly (as for `...0`), else refuse.
+        if float(obj) != obj:
+            raise InvalidInput(f"pta: integer {obj} at {path} would be changed by RFC 8785, which reads numbers "
+                               "as IEEE doubles; write it as a string", field="pta")
+        return float(obj)
     if isinstance(obj, Mapping):
         return {k: _as_double(v, f"{path}.{k}") for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
