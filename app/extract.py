@@ -244,6 +244,9 @@ def _gps_items(items: list[tuple[str, Any]], doc: Mapping[str, Any]) -> tuple[li
     The plane's origin is `gps_origin: {latitude, longitude(, altitude)}` when the file gives one, else the
     first waypoint; a `start` given in GPS is converted too (a planar `start` cannot be mixed with GPS).
     """
+    items = [(where, {("latitude" if k == "lat" else "longitude" if k in ("lon", "lng") else k): x
+                      for k, x in v.items()}) if isinstance(v, Mapping) and ("lat" in v or "lon" in v) else (where, v)
+             for where, v in items]
     is_gps = [isinstance(v, Mapping) and ("latitude" in v or "longitude" in v) for _, v in items]
     if not any(is_gps):
         return items, None
@@ -273,6 +276,26 @@ def _gps_items(items: list[tuple[str, Any]], doc: Mapping[str, Any]) -> tuple[li
 _PANEL_KEY = re.compile(r"^waypoint\d+$")
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, Decimal, float)) and not isinstance(v, bool)
+
+
+def _columns_or_pairs(raw: Any, key: str) -> Any:
+    """`{x: [...], y: [...](, z: [...])}` columns and flat `[x1, y1, x2, y2, ...]` lists as waypoint lists."""
+    if isinstance(raw, Mapping) and isinstance(raw.get("x"), list) and isinstance(raw.get("y"), list):
+        cols = {c: raw[c] for c in ("x", "y", "z") if isinstance(raw.get(c), list)}
+        if len({len(v) for v in cols.values()}) != 1:
+            raise ExtractError(f"the coordinate lists {', '.join(sorted(cols))} differ in length", field=key)
+        n = len(cols["x"])
+        return [{c: cols[c][i] for c in cols} for i in range(n)]
+    if isinstance(raw, list) and raw and all(_is_number(v) for v in raw):
+        if len(raw) % 2:
+            raise ExtractError(f"a flat list of numbers is read as x1, y1, x2, y2, ...; it has an odd length "
+                               f"({len(raw)})", field=key)
+        return [{"x": raw[i], "y": raw[i + 1]} for i in range(0, len(raw), 2)]
+    return raw
+
+
 def _named(name: str, value: Any) -> Any:
     """A named location (`kitchen: [x, y, yaw]` or `kitchen: {x, y}`) as a waypoint whose id is its name."""
     if isinstance(value, Mapping):
@@ -300,13 +323,16 @@ def parse_route(doc: Any) -> Route:
     if isinstance(doc, list):
         doc = {"waypoints": doc}
     doc = _waypoint_document(doc)
+    if isinstance(doc, Mapping) and doc and "waypoints" not in doc and "poses" not in doc and all(
+            (type(k) is int or (isinstance(k, str) and k.isdigit())) and isinstance(v, Mapping) for k, v in doc.items()):
+        doc = {"waypoints": {str(k): v for k, v in doc.items()}}  # `1: {latitude, longitude}`, `2: ...`
     if not isinstance(doc, Mapping):
         raise ExtractError("the file must hold a mapping with `waypoints` (or a list of poses)", field="file")
     key = "waypoints" if "waypoints" in doc else "poses" if "poses" in doc else None
     if key is None:
         raise ExtractError("missing (no `waypoints` or `poses` list, at the top or under "
                            "`<node>: ros__parameters:`)", field="waypoints")
-    raw = doc[key]
+    raw = _columns_or_pairs(doc[key], key)
     items: list[tuple[str, Any]]
     if isinstance(raw, Mapping):
         if raw and all(_PANEL_KEY.match(str(k)) for k in raw):  # the Nav2 rviz panel: waypoint0, waypoint1, ...

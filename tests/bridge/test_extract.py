@@ -247,3 +247,16 @@ def test_length_squared_of_float32_coordinates_is_a_canonical_decimal() -> None:
     req = request({"start": [0, 0], "waypoints": [[x, y]]}, robot_id="r", limits=Limits.checked(1, 1), deadline=D(100))
     ls = req["pta"]["route"]["legs"][0]["length_squared"]
     assert "/" not in ls and D(ls) == D(repr(x)) ** 2 + D(repr(y)) ** 2
+
+
+def test_coordinate_columns_flat_pairs_lat_lon_and_numbered_gps_points() -> None:
+    cols = parse_route({"node": {"ros__parameters": {"waypoints": {"x": [1, 2], "y": [0, 0], "z": [0, 0]}}}})
+    assert [(w.pose.x, w.pose.y) for w in cols.waypoints] == [(1, 0), (2, 0)]
+    flat = parse_route({"/**": {"ros__parameters": {"waypoints": [D("1.0"), D("0.5"), -1, D("0.5")]}}})
+    assert [(w.pose.x, w.pose.y) for w in flat.waypoints] == [(1, D("0.5")), (-1, D("0.5"))]
+    with pytest.raises(ExtractError, match="odd length"):
+        parse_route({"waypoints": [1, 2, 3]})
+    short = {"waypoints": [{"name": "A", "lat": 55.0, "lon": 37.0}, {"name": "B", "lat": 55.0, "lon": 37.001}]}
+    assert [w.id for w in parse_route(short).waypoints] == ["A", "B"]
+    numbered = parse_route({1: {"latitude": 35.9, "longitude": 126.9}, 2: {"latitude": 35.9, "longitude": 126.901}})
+    assert [w.id for w in numbered.waypoints] == ["1", "2"] and D(90) < numbered.waypoints[1].pose.x < D(91)
