@@ -137,6 +137,16 @@ def stop_bridge(proc: subprocess.Popen[str], sig: int = signal.SIGINT, timeout: 
     return proc.returncode, summary, err
 
 
+def finish(proc: subprocess.Popen[str], timeout: float = 120) -> tuple[str, str]:
+    """The bridge's output once it exits by itself; killed (and the test failed with its log) if it does not."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"the bridge did not exit within {timeout} s:\n{err[-3000:]}") from None
+
+
 def admit(ca: Server, req: dict[str, Any]) -> tuple[str, str]:
     with ca.client(ca.token("fleet")) as c:
         r = c.post("/v1/admissions", json=req)
@@ -296,7 +306,7 @@ def test_ca_down_in_the_middle_spools_then_drains(ca: Server, graph: Graph, doma
 def test_wrongly_named_message_type_is_a_clear_error(ca: Server, domain: int, tmp_path: Path) -> None:
     cert_id, token = admit(ca, request(1))
     proc = start_bridge(ca, token, cert_id, tmp_path, domain, "--message-type", "/veriros/leg_done=std_msgs/msg/Strng")
-    out, err = proc.communicate(timeout=120)
+    out, err = finish(proc)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "message type 'std_msgs/msg/Strng' does not exist: std_msgs.msg has no Strng" in err
 
@@ -310,8 +320,11 @@ def test_leg_done_of_a_type_without_a_string_is_a_clear_error(ca: Server, graph:
     legs = graph.publisher(Int32, "/veriros/leg_done")
     proc = start_bridge(ca, token, cert_id, tmp_path, domain)
     wait_subscribed(legs)
-    legs.publish(Int32(data=1))
-    out, err = proc.communicate(timeout=120)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:  # until the bridge has its mission start
+        legs.publish(Int32(data=1))
+        time.sleep(0.2)
+    out, err = finish(proc)
     assert proc.returncode == 1 and "Traceback" not in err
     assert "leg_done on /veriros/leg_done: field 'data' is not a string job id" in err
 

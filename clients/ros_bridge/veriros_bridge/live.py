@@ -68,7 +68,7 @@ class LiveSource:
     """Messages from live ROS 2 topics (see the module docstring). Use as a context manager."""
 
     def __init__(self, node_name: str = "veriros_bridge", *, discovery_s: float = 0.5,
-                 message_types: Mapping[str, str] | None = None, settle_s: float = 1.0) -> None:
+                 message_types: Mapping[str, str] | None = None, settle_s: float = 2.0) -> None:
         require_rclpy()
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
