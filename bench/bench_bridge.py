@@ -225,6 +225,9 @@ def live_run(srv: Server, fleet: str, robot: str, work: Path) -> dict[str, Any]:
     import random
     import signal
 
+    # UDP on loopback, not Fast DDS's shared-memory transport: with keep-all writers and large messages the
+    # shared-memory segments filled up and the writer stalled for good in a first run (see RESULTS).
+    os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = os.environ.get("VERIROS_BENCH_DDS_TRANSPORT", "UDPv4")
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     # baseline: the same publisher, a plain counting subscriber
     domain = random.randrange(100, 200)
