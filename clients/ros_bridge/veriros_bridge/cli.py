@@ -347,7 +347,8 @@ def cmd_live(args: argparse.Namespace) -> int:
                 result = runner.run(spool, client, engine, cursor,
                                     lambda should_stop: source.messages(
                                         engine.topics, should_stop=should_stop,
-                                        first=engine.mission_start_topics if engine.await_mission_start else None),
+                                        first=engine.mission_start_topics if engine.await_mission_start else None,
+                                        on_tick=publisher.flush if publisher is not None else None),
                                     batch_size=args.batch_size, give_up_after=args.give_up_after,
                                     drain_timeout=args.drain_timeout, stop=stop,
                                     record_delays=args.record_delays)
@@ -355,6 +356,7 @@ def cmd_live(args: argparse.Namespace) -> int:
                 _final_status(result, tracker, timeout=min(10.0, max(1.0, args.drain_timeout)))
                 if publisher is not None:
                     publisher.stop()
+                    publisher.flush()
                     publisher.publish(tracker.current())  # the final word, latched for late subscribers
         finally:
             if publisher is not None:

@@ -200,7 +200,8 @@ class LiveSource:
         return callback
 
     def messages(self, topics: set[str], *, rate: float = 0.0, should_stop: Callable[[], bool] | None = None,
-                 first: set[str] | None = None) -> Iterator[Message | None]:
+                 first: set[str] | None = None, on_tick: Callable[[], None] | None = None
+                 ) -> Iterator[Message | None]:
         """Yield messages on `topics` as they arrive until `should_stop()`; None when a spin brought nothing.
 
         `first` are the mission start topics: subscribed before the others (see `_start_settled`).
@@ -219,6 +220,8 @@ class LiveSource:
             if now >= next_discovery:
                 self._subscribe_new(topics, first)
                 next_discovery = now + self._discovery_s
+            if on_tick is not None:
+                on_tick()  # e.g. publish the status: rclpy is only ever used from this thread
             spin_once(timeout_sec=0.05)
             if inbox:
                 batch = inbox[:]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -159,6 +160,7 @@ class StatusPublisher(threading.Thread):
         self.poll_every = min(poll_every, period)
         self.stop_event = threading.Event()
         self.published: list[Status] = []  # what went out, for the final report and tests
+        self._due: deque[Status] = deque()  # polled here, published by the spinning thread (`flush`)
 
     def to_message(self, st: Status) -> Any:
         """The DiagnosticArray for one status."""
@@ -175,8 +177,14 @@ class StatusPublisher(threading.Thread):
         return arr
 
     def publish(self, st: Status) -> None:
+        """Publish now (call from the thread that spins the node, or after spinning stopped)."""
         self._pub.publish(self.to_message(st))
         self.published.append(st)
+
+    def flush(self) -> None:
+        """Publish what the polling thread queued; runs in the spinning thread, so rclpy is used by one thread."""
+        while self._due:
+            self.publish(self._due.popleft())
 
     def run(self) -> None:
         last_key: tuple[Any, ...] | None = None
@@ -188,7 +196,7 @@ class StatusPublisher(threading.Thread):
                 if st.change_key() != last_key or now - last_sent >= self.period:
                     if st.change_key() != last_key:
                         log.info("certificate status: %s (%s)", st.status, st.message)
-                    self.publish(st)
+                    self._due.append(st)
                     last_key, last_sent = st.change_key(), now
                 self.stop_event.wait(self.poll_every)
         except Exception as exc:  # noqa: BLE001 - a dying status thread must say why, not vanish
