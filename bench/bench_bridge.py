@@ -225,9 +225,8 @@ def live_run(srv: Server, fleet: str, robot: str, work: Path) -> dict[str, Any]:
     import random
     import signal
 
-    # UDP on loopback, not Fast DDS's shared-memory transport: with keep-all writers and large messages the
-    # shared-memory segments filled up and the writer stalled for good in a first run (see RESULTS).
-    os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = os.environ.get("VERIROS_BENCH_DDS_TRANSPORT", "UDPv4")
+    # Fast DDS's transports (DEFAULT: shared memory + UDP; UDPv4: loopback UDP only), chosen per run.
+    os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = os.environ.get("VERIROS_BENCH_DDS_TRANSPORT", "DEFAULT")
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     # baseline: the same publisher, a plain counting subscriber
     domain = random.randrange(100, 200)
@@ -256,7 +255,8 @@ def live_run(srv: Server, fleet: str, robot: str, work: Path) -> dict[str, Any]:
         domain, LIVE_MESSAGES,
         lambda pubs, legs: all(pubs[t].get_subscription_count() for t in mapped) and legs.get_subscription_count(),
         legs=True)
-    expected = counts["/odom"] + counts["/perception/ok"] + counts["/veriros/leg_done"]
+    # speed_limit looks 0.1 s ahead (50 samples at 2 ms): the last 50 /odom samples get no value (yet)
+    expected = counts["/odom"] - 50 + counts["/perception/ok"] + counts["/veriros/leg_done"]
     with srv.client(fleet) as c:
         deadline = time.monotonic() + 300
         while True:
