@@ -38,7 +38,7 @@ def run_doc(doc: Path, tmp_path: Path, *, section: str | None = None) -> subproc
     (tmp_path / ".venv").symlink_to(VENV)
     env = {k: v for k, v in os.environ.items() if not k.startswith("VERIROS_")}
     env["VERIROS_SERVER"] = f"http://127.0.0.1:{port}"  # what the docs reach by default (8080) is this port
-    env["PYTHONPATH"] = str(ROOT)  # the README's `python -` snippet imports clients.ros_bridge from the repo
+    env["PYTHONPATH"] = str(ROOT)  # the snippets run from a temporary directory, as a user beside the checkout
     return subprocess.run(["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=600,
                           env=env)
 
@@ -53,7 +53,8 @@ def test_operations_md_runs_as_written(tmp_path: Path) -> None:
     assert '"event":"token.created"' in out.stdout
 
 
-@pytest.mark.skipif(not (ROOT / "clients" / "ros_bridge" / "synth.py").exists(), reason="bridge synth missing")
+@pytest.mark.skipif(not (ROOT / "clients" / "ros_bridge" / "veriros_bridge" / "synth.py").exists(),
+                    reason="bridge synth missing")
 def test_readme_tour_runs_as_written(tmp_path: Path) -> None:
     out = run_doc(ROOT / "README.md", tmp_path, section="## A short tour")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
