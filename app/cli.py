@@ -60,7 +60,9 @@ def _open_db(args: argparse.Namespace, *, create: bool = True) -> Any:
             raise NoDatabase(f"no database in {settings.data_dir.resolve()}: is --data-dir (or "
                              "$VERIROS_DATA_DIR) the directory `veriros serve` uses?")
         print(f"veriros: note: created a new database in {settings.data_dir.resolve()}", file=sys.stderr)
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    from app import datadir
+
+    datadir.prepare(settings.data_dir, settings.database_url)  # 0700/0600 whatever the umask
     upgrade(settings.database_url)
     return make_engine(settings.database_url)
 
@@ -72,11 +74,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from app import startup
+    from app.errors import VerirosError
     from app.main import create_app
 
     settings = _settings(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(settings, run_worker=not args.no_worker)
+    try:  # refusals (unsafe modes, keys, rollback) as one line before uvicorn, not a lifespan traceback
+        startup.prepare(settings, accept_rollback=args.accept_rollback)
+    except VerirosError as exc:
+        return _err(f"refusing to start: {getattr(exc, 'detail', exc.message)}")
+    app = create_app(settings, run_worker=not args.no_worker, accept_rollback=args.accept_rollback)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
     return 0
 
@@ -129,12 +137,29 @@ def cmd_token_revoke(args: argparse.Namespace) -> int:
 
 
 def cmd_keys_rotate(args: argparse.Namespace) -> int:
-    from app.certs.keys import KeyStore
+    from app import startup
+    from app.certs.keys import JWKS_MAX_AGE_S, KeyStore
+    from app.errors import VerirosError
 
-    ks = KeyStore(_settings(args).data_dir)
-    ks.ensure()
-    kid = ks.rotate()
-    print(f"new signing key {kid}; the JWKS keeps {len(ks.jwks()['keys'])} public keys")
+    try:
+        engine = _open_db(args, create=False)
+        ks = KeyStore(_settings(args).data_dir)
+        ks.ensure(create=not startup.holds_certificates(engine))
+        engine.dispose()
+        if args.now:
+            kid = ks.rotate()
+            print(f"new signing key {kid}, signing now; the JWKS keeps {len(ks.jwks()['keys'])} public keys. "
+                  f"Verifiers holding a JWKS fetched in the last {JWKS_MAX_AGE_S} s reject what it signs until "
+                  "they refetch")
+        else:
+            r = ks.schedule_rotation(JWKS_MAX_AGE_S)
+            when = jsonio.dumps(r.signs_from)
+            print(f"new signing key {r.kid}, published in the JWKS now; it signs from unix time {when} "
+                  f"(in {JWKS_MAX_AGE_S} s, the JWKS cache lifetime); `keys rotate --now` for emergencies")
+    except NoDatabase as exc:
+        return _err(str(exc))
+    except VerirosError as exc:
+        return _err(getattr(exc, "detail", exc.message))
     return 0
 
 
@@ -309,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--accept-rollback", action="store_true",
+                   help="start although the database is behind the signed high-water mark (a deliberate "
+                        "restore of an older copy); the mark is re-based on the database")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("admit", help="submit a mission (admission request JSON) to the CA")
@@ -327,7 +355,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_verify)
 
     keys = sub.add_parser("keys", help="signing keys").add_subparsers(dest="keys_cmd", required=True, metavar="ACTION")
-    p = keys.add_parser("rotate", help="add a new signing key; old public keys stay in the JWKS")
+    p = keys.add_parser("rotate", help="add a new signing key, published now, signing after the JWKS cache "
+                                       "lifetime; old public keys stay in the JWKS")
+    p.add_argument("--now", action="store_true", help="sign with the new key at once (emergencies: verifiers "
+                                                      "with a cached JWKS reject it until they refetch)")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_keys_rotate)
 
@@ -371,12 +402,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from app.datadir import UnsafeDataDir
+
     args = build_parser().parse_args(argv)
     handler: Handler = args.func
     try:
         return handler(args)
     except NoDatabase as exc:
         return _err(str(exc))
+    except UnsafeDataDir as exc:
+        return _err(exc.message)
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

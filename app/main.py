@@ -12,13 +12,14 @@ from fastapi import FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import app as app_pkg
+from app import startup
 from app.api import errors as api_errors
 from app.api.errors import error_response
 from app.api.routes import admissions, certificates, evidence, ledger, public, status  # ledger hook (issue 3)
-from app.certs.keys import KeyStore
 from app.config import Settings, get_settings
-from app.db import make_engine, upgrade
+from app.db import make_engine
 from app.gate import smt
+from app.highwater import HighWaterKeeper
 from app.metrics import Metrics
 
 log = logging.getLogger("veriros")
@@ -99,21 +100,19 @@ class RequestMetrics:
             self.metrics.latency.labels(scope["method"], name).observe(time.perf_counter() - started)
 
 
-def create_app(settings: Settings | None = None, *, run_worker: bool = True) -> FastAPI:
+def create_app(settings: Settings | None = None, *, run_worker: bool = True, accept_rollback: bool = False) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        upgrade(settings.database_url)
+        # Data directory modes, migrations, pinned keys, high-water mark (refusals name the fix).
+        prepared = startup.prepare(settings, accept_rollback=accept_rollback)
         app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE")
         app.state.read_engine = make_engine(settings.database_url, begin="DEFERRED")
-        keystore = KeyStore(settings.data_dir)
-        keystore.ensure()
-        app.state.keystore = keystore
+        app.state.keystore = prepared.keystore
         smt.warm_up()
-        extras: list[Any] = []
+        extras: list[Any] = [HighWaterKeeper(settings.data_dir, prepared.keystore, app.state.read_engine).start()]
         from app.ledger.service import StatusReader  # ledger hook (issue 3): fast status reads, closed on shutdown
 
         app.state.status_reader = StatusReader(app.state.read_engine)

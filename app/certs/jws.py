@@ -31,7 +31,10 @@ TYP_CERT = "veriros-cert+jwt"
 TYP_STATUS = "veriros-status+jwt"
 TYP_REVOCATIONS = "veriros-revocations+jwt"
 TYP_LEDGER_HEAD = "veriros-ledger-head+jwt"
+# The CA's own record of its highest ledger head (app/highwater.py); never handed to clients.
+TYP_HIGHWATER = "veriros-highwater+jwt"
 TYPS = frozenset({TYP_CERT, TYP_STATUS, TYP_REVOCATIONS, TYP_LEDGER_HEAD})
+_SIGNABLE = TYPS | {TYP_HIGHWATER}
 
 _JWS = PyJWS(algorithms=[ALG])
 
@@ -110,14 +113,14 @@ def parse_payload(data: bytes) -> dict[str, Any]:
 
 def sign(payload: Mapping[str, Any], *, typ: str, keystore: SigningKeySource) -> str:
     """Compact JWS of `payload` with header {alg: EdDSA, kid, typ}, signed by the keystore's current key."""
-    if typ not in TYPS:
+    if typ not in _SIGNABLE:
         raise ValueError(f"unknown token typ {typ!r}; expected one of {sorted(TYPS)}")
     return sign_encoded(payload_json(payload), typ=typ, keystore=keystore)
 
 
 def sign_encoded(data: bytes, *, typ: str, keystore: SigningKeySource) -> str:
     """Compact JWS over payload bytes the caller already encoded (so a large payload is encoded only once)."""
-    if typ not in TYPS:
+    if typ not in _SIGNABLE:
         raise ValueError(f"unknown token typ {typ!r}; expected one of {sorted(TYPS)}")
     kid, key = keystore.current()
     return _JWS.encode(data, key, algorithm=ALG, headers={"kid": kid, "typ": typ})

@@ -41,7 +41,7 @@ def test_admit_verify_rotate_and_tamper(server: Server, tmp_path: Path) -> None:
     assert bad.returncode != 0 and "INVALID" in bad.stdout and "signature" in bad.stdout.lower()
 
     # Rotation: a new kid signs new certificates; the old certificate still verifies.
-    rot = server.cli("keys", "rotate", "--data-dir", str(server.data_dir))
+    rot = server.cli("keys", "rotate", "--now", "--data-dir", str(server.data_dir))
     assert rot.returncode == 0, rot.stderr
     out2 = server.cli("admit", str(mission), "--server", server.url, "--token", fleet, "--out", str(tmp_path / "b.jws"))
     assert out2.returncode == 0

@@ -216,7 +216,7 @@ def test_no_private_key_or_token_secret_in_the_logs_or_answers_of_a_full_run(tmp
             keep(f.post("/v1/admissions", content=b'{"robot_id":"r","jobs":[{"id":"a","release":0,"wcet":1,'
                                                   b'"deadline":3}],"pta":{"\\ud800":1}}',
                         headers={"Content-Type": "application/json"}))
-            rot = srv.cli("keys", "rotate", "--data-dir", str(srv.data_dir))
+            rot = srv.cli("keys", "rotate", "--now", "--data-dir", str(srv.data_dir))
             assert rot.returncode == 0, rot.stderr
             cert2 = admit(f, {}, CASES["A"]["request"])
             keep(post_json(f, f"/v1/certificates/{cert['id']}/revoke", {"comment": "leak test"}))

@@ -173,7 +173,7 @@ def test_a_rewritten_chain_verifies_alone_but_not_against_a_signed_head(ca: Any,
 
 def test_old_certificates_verify_after_rotation_and_only_with_the_old_key(ca: Any) -> None:
     srv = ca["srv"]
-    assert srv.cli("keys", "rotate", "--data-dir", str(srv.data_dir)).returncode == 0
+    assert srv.cli("keys", "rotate", "--now", "--data-dir", str(srv.data_dir)).returncode == 0
     with srv.client(srv.token("fleet")) as f:
         new = admit(f, {}, CASES["A"]["request"])
         jwks = f.get("/.well-known/jwks.json").json()

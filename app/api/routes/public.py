@@ -9,8 +9,10 @@ from starlette.responses import Response
 
 import app as app_pkg
 from app.api.deps import KeyStoreDep, ReadSessionDep
+from app.api.errors import error_response
 from app.api.responses import JSONResponse
 from app.api.schemas import HealthResponse, JwksResponse
+from app.certs.keys import JWKS_MAX_AGE_S
 
 router = APIRouter(tags=["public"])
 
@@ -18,12 +20,16 @@ router = APIRouter(tags=["public"])
 @router.get("/.well-known/jwks.json", response_model=JwksResponse)
 def jwks(keystore: KeyStoreDep) -> Response:
     """Every public key the CA has signed with (RFC 7517); old keys stay so old certificates verify."""
-    return JSONResponse(keystore.jwks(), headers={"Cache-Control": "max-age=300"})
+    return JSONResponse(keystore.jwks(), headers={"Cache-Control": f"max-age={JWKS_MAX_AGE_S}"})
 
 
 @router.get("/healthz", response_model=HealthResponse)
-def healthz(session: ReadSessionDep) -> Response:
+def healthz(session: ReadSessionDep, keystore: KeyStoreDep) -> Response:
     session.exec(text("SELECT 1"))  # type: ignore[call-overload]
+    problem = keystore.problem()  # a key changed or vanished under the running CA: not healthy
+    if problem is not None:
+        return error_response(503, "key_store_error", f"signing key store alarm: {problem}",
+                              headers={"Retry-After": "5"})
     return JSONResponse({"status": "ok", "version": app_pkg.__version__})
 
 
