@@ -34,7 +34,7 @@ class LocalServer:
         self.log_path = data_dir / "serve.log"
 
     def start(self, *extra: str) -> "LocalServer":
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # serve refuses a directory others may write
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen([VERIROS, "serve", "--host", "127.0.0.1", "--port", str(self.port),
                                       "--data-dir", str(self.data_dir), *extra],
