@@ -10,6 +10,7 @@ from datetime import datetime, timezone
 
 from sqlmodel import Session, select
 
+from app import robot_ids
 from app.errors import Forbidden, InvalidInput, NotFound, Unauthenticated
 from app.models import ApiToken
 
@@ -44,6 +45,8 @@ def create_token(session: Session, role: str, robot_id: str | None = None, label
         raise InvalidInput("a robot token needs --robot-id", field="robot_id")
     if role != "robot" and robot_id:
         raise InvalidInput("only robot tokens are bound to a robot_id", field="robot_id")
+    if robot_id is not None:
+        robot_ids.check(robot_id)
     token_id = "tk_" + secrets.token_hex(8)
     secret = secrets.token_urlsafe(32)
     row = ApiToken(id=token_id, secret_sha256=_digest(secret), role=role, robot_id=robot_id, label=label,

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema, field_validator
 
+from app import robot_ids
 from app.jsonio import MAX_DEPTH, depth_ok
 from app.numbers import NumberError, to_decimal
 
@@ -82,6 +83,8 @@ class AdmissionRequest(Strict):
     wcet_method: Literal["measured", "static", "hybrid"] = "measured"
     policy: PolicyIn = Field(default_factory=PolicyIn)
     validity_s: int = Field(default=86400, ge=1, le=10 * 365 * 86400)
+
+    _robot_id_readable = field_validator("robot_id")(robot_ids.pydantic_check)
 
     @field_validator("pta")
     @classmethod
