@@ -74,7 +74,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from app import startup
+    from app import http_limits, startup
     from app.errors import VerirosError
     from app.main import create_app
 
@@ -85,7 +85,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except VerirosError as exc:
         return _err(f"refusing to start: {getattr(exc, 'detail', exc.message)}")
     app = create_app(settings, run_worker=not args.no_worker, accept_rollback=args.accept_rollback)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    limits = http_limits.Limits(max_connections=args.max_connections, head_timeout_s=args.head_timeout_s)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,
+                **http_limits.uvicorn_options(limits))
     return 0
 
 
@@ -334,6 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--max-connections", type=int, default=1000,
+                   help="open connections beyond this get 503 and are closed (default 1000)")
+    p.add_argument("--head-timeout-s", type=float, default=10.0,
+                   help="seconds a connection may take to send a request's headers (default 10)")
     p.add_argument("--accept-rollback", action="store_true",
                    help="start although the database is behind the signed high-water mark (a deliberate "
                         "restore of an older copy); the mark is re-based on the database")

@@ -17,9 +17,10 @@ from app.api import errors as api_errors
 from app.api.errors import error_response
 from app.api.routes import admissions, certificates, evidence, ledger, public, status  # ledger hook (issue 3)
 from app.config import Settings, get_settings
-from app.db import make_engine
+from app.db import API_LOCK_WAIT_S, make_engine
 from app.gate import smt
 from app.highwater import HighWaterKeeper
+from app.http_limits import EarlyAuth
 from app.metrics import Metrics
 
 log = logging.getLogger("veriros")
@@ -108,7 +109,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, acc
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Data directory modes, migrations, pinned keys, high-water mark (refusals name the fix).
         prepared = startup.prepare(settings, accept_rollback=accept_rollback)
-        app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE")
+        app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE", lock_wait_s=API_LOCK_WAIT_S)
         app.state.read_engine = make_engine(settings.database_url, begin="DEFERRED")
         app.state.keystore = prepared.keystore
         smt.warm_up()
@@ -140,6 +141,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, acc
     for r in (admissions.router, certificates.router, public.router, evidence.router, status.router,
               ledger.router):
         app.include_router(r)
+    app.add_middleware(EarlyAuth)  # inside RequestMetrics, so a client leaving mid-body counts as 499
     app.add_middleware(RequestMetrics, metrics=metrics)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app

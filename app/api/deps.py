@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import Depends, Request
 from fastapi.routing import APIRoute
 from sqlmodel import Session
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from app import jsonio
@@ -27,7 +28,8 @@ class DecimalRequest(Request):
                 raise UnsupportedMediaType(f"Content-Type must be application/json (got {ctype or 'none'})")
             raw = await self.body()
             self.state.raw_body = raw
-            self._json = jsonio.loads(raw)
+            # A large body is parsed on a worker thread: the event loop keeps serving others meanwhile.
+            self._json = jsonio.loads(raw) if len(raw) <= 65536 else await run_in_threadpool(jsonio.loads, raw)
             self.state.json_body = self._json
         return self._json
 

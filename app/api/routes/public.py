@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import text
 from starlette.responses import Response
 
 import app as app_pkg
-from app.api.deps import KeyStoreDep, ReadSessionDep
+from app.api.deps import KeyStoreDep
 from app.api.errors import error_response
 from app.api.responses import JSONResponse
 from app.api.schemas import HealthResponse, JwksResponse
@@ -24,8 +23,11 @@ def jwks(keystore: KeyStoreDep) -> Response:
 
 
 @router.get("/healthz", response_model=HealthResponse)
-def healthz(session: ReadSessionDep, keystore: KeyStoreDep) -> Response:
-    session.exec(text("SELECT 1"))  # type: ignore[call-overload]
+async def healthz(request: Request, keystore: KeyStoreDep) -> Response:
+    # On the event loop, not the thread pool: a writer stuck elsewhere may tie up every worker thread for a
+    # few seconds, and liveness must still answer. A WAL read never waits for the write lock.
+    with request.app.state.read_engine.connect() as conn:
+        conn.exec_driver_sql("SELECT 1")
     problem = keystore.problem()  # a key changed or vanished under the running CA: not healthy
     if problem is not None:
         return error_response(503, "key_store_error", f"signing key store alarm: {problem}",
