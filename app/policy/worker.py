@@ -8,7 +8,9 @@ So the statuses after any crash are those of an uninterrupted run.
 
 One worker per database: the `policy_worker` row holds a lease (holder id, expiry). A worker works only while
 it holds the lease and renews it every `lease_s / 3`; others wait and take over once it lapses (a stopped
-worker releases it at once). The write transaction re-checks holder and cursor, so even a worker that lost
+worker releases it at once), once its holder is a dead process on this host, or once it has not been renewed
+for `lease_s` on the waiting worker's monotonic clock. No wall clock decides (a step of the clock can
+neither keep a dead lease alive nor end a live one; see app/leases.py). The worker's own belief that it holds the lease is on its monotonic clock too. The write transaction re-checks holder and cursor, so even a worker that lost
 its lease while computing cannot commit a stale pass. Status rows carry a version: a manual revocation that
 lands between the read and the write makes the pass roll back and recompute.
 
@@ -21,11 +23,8 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import socket
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -33,6 +32,7 @@ from decimal import Decimal
 
 from sqlalchemy.engine import Connection, Engine
 
+from app import leases
 from app.ledger import repository as repo
 from app.ledger import service
 from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
@@ -70,15 +70,18 @@ class PolicyWorker:
 
     def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
                  lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic) -> None:
         self.engine = engine
         self.read_engine = read_engine or engine
         self.poll_s = poll_s
         self.lease_s = lease_s
         self.batch = batch
         self.timer_every_s = timer_every_s
-        self.holder = holder or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.holder = holder or str(leases.this_process())
         self.clock = clock
+        self.monotonic = monotonic
+        self._seen: tuple[str | None, float, str | None] | None = None  # the other holder's row, as last read
+        self._seen_since = 0.0  # when (monotonic) it was first read unchanged
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -140,18 +143,41 @@ class PolicyWorker:
     # ------------------------------------------------------------------------------------------------ lease
 
     def has_lease(self) -> bool:
-        return self.clock() < self._lease_until
+        return self.monotonic() < self._lease_until
 
     def ensure_lease(self) -> bool:
         """Take or renew the lease when a third of it has passed; True while this worker holds it."""
-        now = self.clock()
-        if now < self._lease_until - 2 * self.lease_s / 3:
+        mono = self.monotonic()
+        if mono < self._lease_until - 2 * self.lease_s / 3:
             return True
+        now = self.clock()
+        heartbeat = format_recorded_at(datetime.fromtimestamp(now, timezone.utc))
         with self.engine.begin() as conn:
-            ok = repo.try_lease(conn, self.holder, now, now + self.lease_s,
-                                format_recorded_at(datetime.fromtimestamp(now, timezone.utc)))
-        self._lease_until = now + self.lease_s if ok else 0.0
+            # `now=0`: never judge another holder's expiry by this host's wall clock (lease_until is only
+            # informational); a lapsed lease is one nobody renewed, see _may_take_over.
+            ok = repo.try_lease(conn, self.holder, 0.0, now + self.lease_s, heartbeat)
+            if not ok:
+                row = leases.lease_row(conn)
+                if self._may_take_over(row, mono):
+                    ok = leases.take_over(conn, self.holder, row, now + self.lease_s, heartbeat)
+        self._lease_until = mono + self.lease_s if ok else 0.0
+        if ok:
+            self._seen = None
         return ok
+
+    def _may_take_over(self, row: tuple[str | None, float, str | None], mono: float) -> bool:
+        """Whether another holder's unexpired-looking lease is in fact dead (see the module docstring)."""
+        if leases.holder_is_dead(row[0]):
+            log.warning("worker lease holder %s is a dead process on this host; taking over", row[0])
+            return True
+        if row != self._seen:
+            self._seen, self._seen_since = row, mono
+            return False
+        if mono - self._seen_since >= self.lease_s:
+            log.warning("worker lease holder %s has not renewed for %.0f s (monotonic); taking over", row[0],
+                        mono - self._seen_since)
+            return True
+        return False
 
     # ------------------------------------------------------------------------------------------------ passes
 
@@ -234,11 +260,11 @@ class PolicyWorker:
     def _fence(self, wc: Connection, cursor: int) -> None:
         """Inside the write transaction: still our lease (renewed here) and nobody moved the cursor."""
         now = self.clock()
-        if not repo.try_lease(wc, self.holder, now, now + self.lease_s,
+        if not repo.try_lease(wc, self.holder, 0.0, now + self.lease_s,
                               format_recorded_at(datetime.fromtimestamp(now, timezone.utc))):
             self._lease_until = 0.0
             raise _Retry()
-        self._lease_until = now + self.lease_s
+        self._lease_until = self.monotonic() + self.lease_s
         if repo.worker_cursor(wc)[0] != cursor:
             raise _Retry()
 

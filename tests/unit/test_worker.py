@@ -206,9 +206,12 @@ def test_a_lapsed_lease_is_taken_over_and_the_old_holder_is_fenced(env: Env) -> 
     cert = env.admit("r1")
     w1 = env.worker(lease_s=30)
     w1.run_once()
-    later = env.worker(lease_s=30, clock=lambda: time.time() + 60)
+    mono = [0.0]
+    later = env.worker(lease_s=30, monotonic=lambda: mono[0])
     env.post(cert, [timing(1, "0")])
-    assert later.run_once().entries > 0  # w1's lease has lapsed on `later`'s clock
+    assert later.run_once().entries == 0  # w1 holds the lease ...
+    mono[0] += 30  # ... and has not renewed it for a whole lease period on `later`'s monotonic clock
+    assert later.run_once().entries > 0
     env.post(cert, [timing(2, "0")])
     w1._lease_until = time.time() + 30  # w1 still believes it holds the lease ...
     assert w1.run_once().entries == 0  # ... but the write transaction's fence refuses it
