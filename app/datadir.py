@@ -16,14 +16,14 @@ from pathlib import Path
 
 from sqlalchemy.engine import make_url
 
-from app.errors import VerirosError
+from app.errors import StorageUnavailable
 
 log = logging.getLogger("veriros.datadir")
 
 DB_SUFFIXES = ("", "-wal", "-shm", "-journal")
 
 
-class UnsafeDataDir(VerirosError):
+class UnsafeDataDir(StorageUnavailable):
     """The data directory or a file in it is open to other users, or not ours."""
 
     code = "unsafe_data_dir"

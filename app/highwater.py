@@ -27,7 +27,7 @@ from sqlalchemy.engine import Connection, Engine
 
 from app.certs import jws
 from app.certs.keys import KeyStore
-from app.errors import VerificationFailed, VerirosError
+from app.errors import StorageUnavailable, VerificationFailed
 
 log = logging.getLogger("veriros.highwater")
 
@@ -35,8 +35,8 @@ FILE = "highwater.jws"
 LOCK = ".highwater.lock"
 
 
-class RollbackDetected(VerirosError):
-    """The database's ledger is behind (or off) the signed high-water mark."""
+class RollbackDetected(StorageUnavailable):
+    """The database's ledger is behind (or off) the signed high-water mark (a start-up refusal; 503 if ever served)."""
 
     code = "rollback_detected"
 

@@ -12,10 +12,13 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from app import jsonio
+from app.api.errors import UnsupportedMediaType, domain_error_response
 from app.auth import Principal, authenticate
+from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
 from app.config import Settings
 from app.errors import InvalidInput, Unauthenticated, VerirosError
+from app.ledger.core import Ledger
 
 
 class DecimalRequest(Request):
@@ -34,10 +37,6 @@ class DecimalRequest(Request):
         return self._json
 
 
-class UnsupportedMediaType(VerirosError):
-    code = "unsupported_media_type"
-
-
 class DecimalRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
@@ -45,8 +44,6 @@ class DecimalRoute(APIRoute):
 
         async def route(request: Request) -> Response:
             req = DecimalRequest(request.scope, request.receive)
-            from app.api.errors import domain_error_response
-
             if takes_body and not req.headers.get("authorization"):
                 # Every body-taking route needs a token: an anonymous caller gets 401 before any parsing.
                 return domain_error_response(Unauthenticated("missing bearer token"))
@@ -77,6 +74,16 @@ def get_settings_dep(request: Request) -> Settings:
 def get_keystore(request: Request) -> KeyStore:
     ks: KeyStore = request.app.state.keystore
     return ks
+
+
+def get_lifecycle(request: Request) -> Lifecycle:
+    lifecycle: Lifecycle = request.app.state.lifecycle
+    return lifecycle
+
+
+def get_ledger(request: Request) -> Ledger:
+    ledger: Ledger = request.app.state.ledger
+    return ledger
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -110,6 +117,8 @@ ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 KeyStoreDep = Annotated[KeyStore, Depends(get_keystore)]
+LifecycleDep = Annotated[Lifecycle, Depends(get_lifecycle)]
+LedgerDep = Annotated[Ledger, Depends(get_ledger)]
 
 __all__ = ["DecimalRoute", "InvalidInput", "SessionDep", "ReadSessionDep", "PrincipalDep", "SettingsDep",
-           "KeyStoreDep", "UnsupportedMediaType"]
+           "KeyStoreDep", "LifecycleDep", "LedgerDep", "UnsupportedMediaType"]

@@ -64,6 +64,7 @@ JWKS_MAX_AGE_S = 300
 _KID_RE = re.compile(r"^[A-Za-z0-9_-]{43}$")  # base64url of a SHA-256 digest, no padding
 
 log = logging.getLogger("veriros.keys")
+_ABS_PATH = re.compile(r"(?<![\w.])/[^\s:;,'\"()]+")  # an absolute path inside a message
 
 
 class KeyStoreError(StorageUnavailable):
@@ -76,7 +77,7 @@ class KeyStoreError(StorageUnavailable):
     code = "key_store_error"
 
     def __init__(self, message: str, *, detail: str | None = None) -> None:
-        super().__init__(message)
+        super().__init__(_ABS_PATH.sub("<path>", message))
         self.detail = detail or message
 
 
