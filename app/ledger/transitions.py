@@ -9,6 +9,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import replace
 from datetime import datetime
+from decimal import Decimal
 from typing import Any
 
 from sqlalchemy.engine import Connection
@@ -16,12 +17,12 @@ from sqlalchemy.engine import Connection
 from app.errors import Conflict, NotFound
 from app.ledger import repository as repo
 from app.ledger.facts import cert_meta
-from app.ledger.hashing import canonical_body, format_recorded_at, ledger_value
+from app.ledger.hashing import LedgerEntry, canonical_body, format_recorded_at, ledger_value, parse_recorded_at
 from app.ledger.models import StoredStatus, utc
 from app.ledger.status import stale_at, state_text
 from app.models import Certificate
 from app.policy import rules
-from app.policy.rules import CertificatePolicy, Transition
+from app.policy.rules import CertificatePolicy, Observation, Transition
 
 KIND_ADMISSION = "admission"
 KIND_STATUS = "status"
@@ -67,12 +68,35 @@ def apply_transitions(conn: Connection, old: StoredStatus, policy: CertificatePo
     return row, stale_at(policy, state)
 
 
+def evidence_observation(entry: LedgerEntry, *, with_time: bool) -> Observation:
+    """An evidence entry as the policy sees it (wall-clock receipt time only when staleness needs it)."""
+    b = json.loads(entry.body_text)
+    c = b.get("counters") or {}
+    rob = b.get("robustness")
+    return Observation(
+        ledger_seq=entry.seq, property_id=b["property_id"], t=Decimal(b["t"]),
+        robustness=None if rob is None else Decimal(rob), failures=int(c.get("failures", 0)),
+        trials=int(c.get("trials", 0)), config_sha256=b.get("config_sha256"),
+        recorded_at=parse_recorded_at(entry.recorded_at) if with_time else None)
+
+
+def pending_evidence(conn: Connection, cert_id: str, after_seq: int) -> list[LedgerEntry]:
+    """The certificate's evidence entries after `after_seq` (the worker's backlog for it), in ledger order."""
+    rows = conn.exec_driver_sql(
+        "SELECT seq, kind, certificate_id, body, recorded_at, hash FROM ledger_entries "
+        "WHERE seq > ? AND kind = 'evidence' AND certificate_id = ? ORDER BY seq", (after_seq, cert_id)).fetchall()
+    return [LedgerEntry(r[0], r[1], r[2], r[3], r[4], r[5]) for r in rows]
+
+
 def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason: str = rules.MANUAL_REASON,
                        cause: Mapping[str, Any] | None = None, detail: Mapping[str, Any] | None = None) -> bool:
-    """Revoke (manual, or superseded by recertify): a ledger entry and the new status, in the caller's write
+    """Revoke (manual, or superseded by recertify): ledger entries and the new status, in the caller's write
     transaction (the caller commits, then notifies the worker).
 
-    Returns False when the certificate was already revoked (it keeps its first reason; nothing is written).
+    Evidence of the certificate that the worker has not applied yet is folded in first, in ledger order, and
+    its status changes are written before the revocation (SPEC §7: statuses follow from the ledger in order).
+    If that evidence already revokes the certificate, it keeps that reason and no manual revocation is
+    written. Returns False when nothing was written (it was revoked already).
     """
     stored = repo.load_status(conn, cert_id)
     if stored is None:
@@ -80,10 +104,21 @@ def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason:
         raise NotFound(f"certificate {cert_id} has no status", field="id")
     meta = cert_meta(conn, cert_id)
     state = rules.state_from_json(json.loads(stored.state_json))
-    new_state, tr = rules.revoke(state, reason, cause or {"kind": "manual"}, detail)
-    if tr is None:
+    transitions: list[Transition] = []
+    backlog = pending_evidence(conn, cert_id, max(repo.worker_cursor(conn)[0], state.applied_through))
+    with_time = meta.policy.stale_after_s is not None
+    for e in backlog:
+        state, tr = rules.observe(meta.policy, state, evidence_observation(e, with_time=with_time))
+        if tr is not None:
+            transitions.append(tr)
+    if backlog:
+        state = replace(state, applied_through=backlog[-1].seq)
+    state, tr = rules.revoke(state, reason, cause or {"kind": "manual"}, detail)
+    if tr is not None:
+        transitions.append(tr)
+    if not transitions and not backlog:
         return False
-    row, due = apply_transitions(conn, stored, meta.policy, new_state, [tr], format_recorded_at(now))
+    row, due = apply_transitions(conn, stored, meta.policy, state, transitions, format_recorded_at(now))
     if not repo.update_statuses(conn, [(row, stored.version, due)]):
         raise Conflict("the certificate's status changed concurrently; retry", field="id")
-    return True
+    return bool(transitions)

@@ -448,6 +448,9 @@ class CertState:
     stale_ok_streak: int = 0
     last_evidence_at: datetime | None = None
     observations: int = 0
+    # Ledger seq up to which this certificate's evidence is already folded in, ahead of the worker's cursor
+    # (a manual revocation folds pending evidence first, so statuses follow ledger order); the worker skips it.
+    applied_through: int = 0
 
     def prop(self, property_id: str) -> PropertyState:
         for pid, ps in self.properties:
@@ -504,7 +507,7 @@ def observe(policy: CertificatePolicy, state: CertState, obs: Observation) -> tu
     cause = {"kind": "evidence", "seq": obs.ledger_seq}
     if policy.config_sha256 is not None and obs.config_sha256 != policy.config_sha256:
         revoked = CertState(REVOKED, BINDING_REASON, None, state.properties, state.stale, state.stale_ok_streak,
-                            last_ev, n_obs)
+                            last_ev, n_obs, state.applied_through)
         return _change(state, revoked, cause, {"property_id": obs.property_id, "config_sha256": obs.config_sha256,
                                                "expected": policy.config_sha256})
     rule = policy.rule(obs.property_id)
@@ -546,7 +549,7 @@ def observe(policy: CertificatePolicy, state: CertState, obs: Observation) -> tu
         status, reason, pid = REVOKED, _reason_for(rule), rule.id
     else:
         status, reason, pid = _settle(policy, state.status, state.property_id, props, stale, obs.property_id)
-    new = CertState(status, reason, pid, props, stale, stale_streak, last_ev, n_obs)
+    new = CertState(status, reason, pid, props, stale, stale_streak, last_ev, n_obs, state.applied_through)
     if (state.status, state.reason, state.property_id) == (status, reason, pid):
         return new, None
     return _change(state, new, cause, _observation_detail(rule, obs, outcome, new_ps))
@@ -661,6 +664,7 @@ def state_to_json(state: CertState) -> dict[str, Any]:
         "status": state.status, "reason": state.reason, "property_id": state.property_id,
         "stale": state.stale, "stale_ok_streak": state.stale_ok_streak,
         "last_evidence_at": _dt_text(state.last_evidence_at), "observations": state.observations,
+        "applied_through": state.applied_through,
         "properties": {pid: {
             "failures": ps.failures, "trials": ps.trials, "observations": ps.observations,
             "last_outcome": None if ps.last_outcome is None else ps.last_outcome.value, "last_ok": ps.last_ok,
@@ -684,7 +688,8 @@ def state_from_json(d: Mapping[str, Any]) -> CertState:
                      properties=tuple(props), stale=bool(d.get("stale", False)),
                      stale_ok_streak=int(d.get("stale_ok_streak", 0)),
                      last_evidence_at=_dt_parse(d.get("last_evidence_at")),
-                     observations=int(d.get("observations", 0)))
+                     observations=int(d.get("observations", 0)),
+                     applied_through=int(d.get("applied_through", 0)))
 
 
 def observation_counts_ok(failures: Any, trials: Any) -> tuple[int, int]:

@@ -28,18 +28,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from decimal import Decimal
 
 from sqlalchemy.engine import Connection, Engine
 
 from app import leases
 from app.ledger import repository as repo
 from app.ledger.facts import CertMeta, cert_metas
-from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
+from app.ledger.hashing import LedgerEntry, format_recorded_at
 from app.ledger.ingest import KIND_EVIDENCE, AppendListeners
 from app.ledger.models import StoredStatus
 from app.ledger.status import state_text
-from app.ledger.transitions import apply_transitions
+from app.ledger.transitions import apply_transitions, evidence_observation
 from app.policy import rules
 from app.policy.rules import Observation, Transition
 
@@ -58,14 +57,7 @@ class PassResult:
 
 def observation(entry: LedgerEntry, *, with_time: bool) -> Observation:
     """An evidence entry as the policy sees it (wall-clock receipt time only when staleness needs it)."""
-    b = json.loads(entry.body_text)
-    c = b.get("counters") or {}
-    rob = b.get("robustness")
-    return Observation(
-        ledger_seq=entry.seq, property_id=b["property_id"], t=Decimal(b["t"]),
-        robustness=None if rob is None else Decimal(rob), failures=int(c.get("failures", 0)),
-        trials=int(c.get("trials", 0)), config_sha256=b.get("config_sha256"),
-        recorded_at=parse_recorded_at(entry.recorded_at) if with_time else None)
+    return evidence_observation(entry, with_time=with_time)
 
 
 class PolicyWorker:
@@ -236,6 +228,8 @@ class PolicyWorker:
         for e in entries:
             if e.kind != KIND_EVIDENCE or e.certificate_id is None:
                 continue
+            if e.seq <= states[e.certificate_id].applied_through:
+                continue  # folded in already, by a manual revocation ahead of this pass
             meta = metas[e.certificate_id]
             obs = observation(e, with_time=meta.policy.stale_after_s is not None)
             states[e.certificate_id], tr = rules.observe(meta.policy, states[e.certificate_id], obs)

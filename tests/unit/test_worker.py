@@ -242,7 +242,9 @@ def test_a_manual_revocation_during_a_pass_wins(env: Env, monkeypatch: pytest.Mo
     st = env.status(cert)
     assert (st.status, st.reason) == ("revoked", "manual")
     _, entries, _ = env.snapshot()
-    assert [(k, json.loads(b)["reason"]) for k, _, b in entries] == [("revocation", "manual")]
+    # The failing tuple was in the ledger before the revocation: it degrades first (SPEC §7, ledger order).
+    assert [(k, json.loads(b)["reason"]) for k, _, b in entries] == [("status", "robustness"),
+                                                                      ("revocation", "manual")]
 
 
 def test_stale_evidence_timer(env: Env) -> None:
