@@ -431,9 +431,12 @@ class PropertyState:
     last_outcome: Outcome | None = None
     last_ok: bool = True
     fail_run: int = 0
-    fail_run_start_t: Decimal | None = None
+    fail_run_start_t: Decimal | None = None  # the smallest `t` of the failing run
     pending: bool = False  # its latest not-ok observation has not yet been followed by k consecutive ok ones
     ok_streak: int = 0
+    # The largest `t` of the failing run (None: equal to fail_run_start_t). A run spans max t - min t, so a
+    # robot sending `t` backwards (1000, 500, 0, 900) cannot keep a long failing run under delta_rev_s.
+    fail_run_max_t: Decimal | None = None
 
 
 @dataclass(frozen=True)
@@ -522,13 +525,16 @@ def observe(policy: CertificatePolicy, state: CertState, obs: Observation) -> tu
         s, n = s + obs.failures, n + obs.trials
         outcome = probabilistic_outcome(rule, s, n)
         ok = outcome is Outcome.PASS or (outcome is Outcome.INCONCLUSIVE and point_estimate_within(rule, s, n))
+    fail_max: Decimal | None
     if outcome is Outcome.FAIL:
         if ps.last_outcome is Outcome.FAIL and ps.fail_run_start_t is not None:
-            fail_run, fail_start = ps.fail_run + 1, ps.fail_run_start_t
+            prev_max = ps.fail_run_start_t if ps.fail_run_max_t is None else ps.fail_run_max_t
+            fail_run = ps.fail_run + 1
+            fail_start, fail_max = min(ps.fail_run_start_t, obs.t), max(prev_max, obs.t)
         else:
-            fail_run, fail_start = 1, obs.t
+            fail_run, fail_start, fail_max = 1, obs.t, obs.t
     else:
-        fail_run, fail_start = 0, None
+        fail_run, fail_start, fail_max = 0, None, None
     pending, ok_streak = ps.pending, ps.ok_streak
     if not ok:
         pending, ok_streak = True, 0
@@ -536,7 +542,8 @@ def observe(policy: CertificatePolicy, state: CertState, obs: Observation) -> tu
         ok_streak += 1
         if ok_streak >= policy.k:
             pending, ok_streak = False, 0
-    new_ps = PropertyState(s, n, ps.observations + 1, outcome, ok, fail_run, fail_start, pending, ok_streak)
+    new_ps = PropertyState(s, n, ps.observations + 1, outcome, ok, fail_run, fail_start, pending, ok_streak,
+                           fail_max)
     props = _with_prop(state.properties, obs.property_id, new_ps)
     stale, stale_streak = state.stale, state.stale_ok_streak
     if stale:
@@ -545,7 +552,8 @@ def observe(policy: CertificatePolicy, state: CertState, obs: Observation) -> tu
             stale, stale_streak = False, 0
     reason: str | None
     pid: str | None
-    if fail_start is not None and (fail_run >= policy.k or _EXACT.subtract(obs.t, fail_start) >= policy.delta_rev_s):
+    if fail_start is not None and fail_max is not None and (
+            fail_run >= policy.k or _EXACT.subtract(fail_max, fail_start) >= policy.delta_rev_s):
         status, reason, pid = REVOKED, _reason_for(rule), rule.id
     else:
         status, reason, pid = _settle(policy, state.status, state.property_id, props, stale, obs.property_id)
@@ -670,7 +678,9 @@ def state_to_json(state: CertState) -> dict[str, Any]:
             "last_outcome": None if ps.last_outcome is None else ps.last_outcome.value, "last_ok": ps.last_ok,
             "fail_run": ps.fail_run,
             "fail_run_start_t": None if ps.fail_run_start_t is None else _text(ps.fail_run_start_t),
-            "pending": ps.pending, "ok_streak": ps.ok_streak} for pid, ps in state.properties},
+            "pending": ps.pending, "ok_streak": ps.ok_streak,
+            "fail_run_max_t": None if ps.fail_run_max_t is None else _text(ps.fail_run_max_t)}
+            for pid, ps in state.properties},
     }
 
 
@@ -683,7 +693,8 @@ def state_from_json(d: Mapping[str, Any]) -> CertState:
             last_outcome=None if p["last_outcome"] is None else Outcome(p["last_outcome"]),
             last_ok=bool(p["last_ok"]), fail_run=int(p["fail_run"]),
             fail_run_start_t=None if p["fail_run_start_t"] is None else Decimal(p["fail_run_start_t"]),
-            pending=bool(p["pending"]), ok_streak=int(p["ok_streak"]))))
+            pending=bool(p["pending"]), ok_streak=int(p["ok_streak"]),
+            fail_run_max_t=None if p.get("fail_run_max_t") is None else Decimal(p["fail_run_max_t"]))))
     return CertState(status=d["status"], reason=d.get("reason"), property_id=d.get("property_id"),
                      properties=tuple(props), stale=bool(d.get("stale", False)),
                      stale_ok_streak=int(d.get("stale_ok_streak", 0)),
