@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from datetime import datetime, timedelta, timezone
 from typing import Protocol
 
@@ -34,6 +35,52 @@ class SystemClock:
     def monotonic(self) -> float:
         """`time.monotonic()`."""
         return time.monotonic()
+
+
+class SteadyClock:
+    """Wall-clock time that never goes backwards: a step of the system clock back is ignored, and time goes on
+    at the monotonic clock's pace from the last reading; a step forward is followed.
+
+    A clock stepped back 600 s would otherwise serve an expired certificate as `valid`, stop stale-evidence
+    timers and write ledger times out of order. `floor(t)` (at start: the ledger's latest `recorded_at`)
+    keeps a restarted process from reading earlier than its predecessor wrote.
+    """
+
+    def __init__(self, wall: Callable[[], float] = time.time, mono: Callable[[], float] = time.monotonic) -> None:
+        self._wall = wall
+        self._mono = mono
+        self._lock = threading.Lock()
+        self._anchor_wall = wall()
+        self._anchor_mono = mono()
+
+    def _steady(self) -> float:
+        with self._lock:
+            wall, mono = self._wall(), self._mono()
+            steady = self._anchor_wall + (mono - self._anchor_mono)
+            if wall > steady:  # the system clock is ahead (or was corrected forward): follow it
+                self._anchor_wall, self._anchor_mono = wall, mono
+                return wall
+            return steady
+
+    def now(self) -> datetime:
+        """The current steady wall-clock time, timezone-aware UTC."""
+        return datetime.fromtimestamp(self._steady(), timezone.utc)
+
+    def timestamp(self) -> float:
+        """`now()` as seconds since the epoch."""
+        return self._steady()
+
+    def monotonic(self) -> float:
+        """`time.monotonic()` (or the injected monotonic source)."""
+        return self._mono()
+
+    def floor(self, at_least: datetime) -> None:
+        """Never read earlier than `at_least` from now on."""
+        ts = at_least.timestamp()
+        with self._lock:
+            mono = self._mono()
+            if self._anchor_wall + (mono - self._anchor_mono) < ts:
+                self._anchor_wall, self._anchor_mono = ts, mono
 
 
 class ManualClock:
@@ -63,4 +110,6 @@ class ManualClock:
             self._mono += seconds
 
 
-SYSTEM: Clock = SystemClock()
+STEADY = SteadyClock()
+# The default clock everywhere: steady wall-clock time (SystemClock reads the raw system clock).
+SYSTEM: Clock = STEADY

@@ -12,8 +12,10 @@ from sqlalchemy.engine import Engine
 
 from app import datadir, highwater
 from app.certs.keys import KeyStore
+from app.clock import STEADY
 from app.config import Settings
 from app.db import make_engine, upgrade
+from app.ledger.hashing import parse_recorded_at
 
 
 @dataclass
@@ -40,6 +42,10 @@ def prepare(settings: Settings, *, accept_rollback: bool = False) -> Prepared:
         keystore = KeyStore(settings.data_dir)
         keystore.ensure(create=not holds_certificates(engine))
         head = highwater.check(settings.data_dir, keystore, engine, accept_rollback=accept_rollback)
+        with engine.connect() as conn:
+            row = conn.exec_driver_sql("SELECT recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
+        if row is not None:  # a clock stepped back across a restart does not take the CA back in time
+            STEADY.floor(parse_recorded_at(row[0]))
     finally:
         engine.dispose()
     return Prepared(keystore, head)

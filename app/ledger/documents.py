@@ -15,7 +15,7 @@ from app.certs.jws import SigningKeySource
 from app.clock import SYSTEM, Clock
 from app.ledger import repository as repo
 from app.ledger.facts import LRU
-from app.ledger.hashing import VerifyResult, format_recorded_at
+from app.ledger.hashing import VerifyResult, format_recorded_at, parse_recorded_at
 from app.ledger.models import StatusView
 
 STATUS_CACHE_S = 1.0
@@ -49,6 +49,9 @@ def status_document(view: StatusView, keystore: SigningKeySource, ttl_s: int,
     Signed anew on each call; `StatusDocuments` reuses one for a short while, as OCSP responders pre-produce.
     """
     now = now or SYSTEM.now()
+    since = parse_recorded_at(view.since) if isinstance(view.since, str) else None
+    if since is not None and since > now:  # `since` (another process's clock) never after `produced_at`
+        now = since
     fields: dict[str, Any] = {
         "certificate_id": view.certificate_id, "status": view.status, "reason": view.reason,
         "property_id": view.property_id, "since": view.since, "evaluated_through": view.evaluated_through,

@@ -37,8 +37,12 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
     """Chain and insert entries `(kind, certificate_id, body_text)` after the head; the caller holds the lock."""
     if not items:
         return []
-    h = head(conn)
-    prev_seq, prev_hash = h.seq, h.hash
+    last = _rows(conn, "SELECT seq, hash, recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1")
+    prev_seq, prev_hash = (last[0][0], last[0][1]) if last else (0, GENESIS_HEX)
+    if last and last[0][2] > recorded_at:
+        # recorded_at never goes backwards along the chain (a clock stepped back, another process's clock):
+        # the fixed-width RFC 3339 text compares in time order.
+        recorded_at = last[0][2]
     entries: list[LedgerEntry] = []
     rows: list[tuple[int, str, str | None, str, str, str, str]] = []
     for kind, cid, body_text in items:

@@ -42,8 +42,8 @@ def record_admission(conn: Connection, row: Certificate, payload: Mapping[str, A
     [entry] = repo.append(conn, [(KIND_ADMISSION, row.id, canonical_body(body))], recorded_at)
     policy = CertificatePolicy.from_payload(payload)
     state = rules.initial_state(issued)
-    repo.insert_status(conn, StoredStatus(row.id, rules.VALID, None, None, recorded_at, entry.seq, state_text(state),
-                                          0), stale_at(policy, state))
+    repo.insert_status(conn, StoredStatus(row.id, rules.VALID, None, None, entry.recorded_at, entry.seq,
+                                          state_text(state), 0), stale_at(policy, state))
 
 
 def transition_kind(tr: Transition) -> str:

@@ -32,6 +32,7 @@ from datetime import datetime, timezone
 from sqlalchemy.engine import Connection, Engine
 
 from app import leases
+from app.clock import STEADY
 from app.ledger import repository as repo
 from app.ledger.facts import CertMeta, cert_metas
 from app.ledger.hashing import LedgerEntry, format_recorded_at
@@ -65,7 +66,7 @@ class PolicyWorker:
 
     def __init__(self, engine: Engine, read_engine: Engine | None = None, *, poll_s: float = 0.02,
                  lease_s: float = 10.0, batch: int = 5000, timer_every_s: float = 1.0, holder: str | None = None,
-                 clock: Callable[[], float] = time.time, listeners: AppendListeners | None = None,
+                 clock: Callable[[], float] = STEADY.timestamp, listeners: AppendListeners | None = None,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
         self.engine = engine
         self.listeners = listeners if listeners is not None else AppendListeners()
