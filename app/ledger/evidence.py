@@ -25,7 +25,7 @@ MAX_TUPLES = 1000
 MAX_DIAG_CHARS = 65536
 MAX_SEQ = 2**53 - 1
 TUPLE_FIELDS = frozenset({"seq", "t", "property_id", "robustness", "counters", "pta_hash", "config_sha256", "diag",
-                          "job_id"})
+                          "job_id", "certificate_id"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,6 +100,20 @@ def prepare_tuple(meta: CertMeta, tup: Any, where: str) -> PreparedTuple:
         raise Conflict(f"{where}.pta_hash {pta[:80]!r} is not the certificate's PTA hash; nothing stored",
                        field=f"{where}.pta_hash")
     parts: list[str] = []
+    # Binding to the certificate: the PTA hash alone is shared by a recertified successor with the same job
+    # set, so a batch captured for the predecessor would be accepted by it. A tuple may name its certificate
+    # (409 when it names another); tuples for a successor must.
+    cid = tup.get("certificate_id")
+    if cid is not None:
+        if type(cid) is not str:
+            raise _bad(where, "certificate_id", "must be a string")
+        if cid != meta.id:
+            raise Conflict(f"{where}.certificate_id {cid[:80]!r} is not this certificate; nothing stored",
+                           field=f"{where}.certificate_id")
+        parts.append('"certificate_id":' + _json_str(cid))
+    elif meta.supersedes is not None:
+        raise InvalidInput(f"{where}.certificate_id: field required for a certificate that supersedes another "
+                           f"({meta.supersedes}): it binds the tuple to this certificate", field=f"{where}.certificate_id")
     if "config_sha256" in tup:
         cfg = tup["config_sha256"]
         parts.append('"config_sha256":' + ("null" if cfg is None else _json_str(_text_field(cfg, where,

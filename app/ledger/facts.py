@@ -41,6 +41,7 @@ class CertMeta:
     policy: CertificatePolicy
     kinds: Mapping[str, str]                 # property id -> deadlines | stl | probabilistic
     deadline_jobs: Mapping[str, frozenset[str]]
+    supersedes: str | None = None            # the certificate this one was recertified from
 
 
 class LRU:
@@ -82,8 +83,10 @@ def meta_from_row(cert_id: str, robot_id: str, pta_hash: str, config_sha256: str
             jobs[p["id"]] = frozenset(p.get("jobs") or [j["id"] for j in props["schedulability"]["jobs"]])
     for p in props.get("probabilistic") or []:
         kinds[p["id"]] = "probabilistic"
+    supersedes = payload.get("supersedes")
     return CertMeta(cert_id, robot_id, pta_hash, config_sha256, parse_db_time(issued_at),
-                    parse_db_time(expires_at), CertificatePolicy.from_payload(payload), kinds, jobs)
+                    parse_db_time(expires_at), CertificatePolicy.from_payload(payload), kinds, jobs,
+                    supersedes if isinstance(supersedes, str) else None)
 
 
 def cert_meta(conn: Connection, cert_id: str) -> CertMeta:
