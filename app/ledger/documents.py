@@ -65,10 +65,12 @@ def revocation_document(conn: Connection, since: int, limit: int, keystore: Sign
     """Signed list of revocations after ledger seq `since`, oldest first; `next_since` continues it."""
     now = now or SYSTEM.now()
     revs = repo.revocations(conn, since, limit)
+    head = repo.head(conn)  # same read transaction: the head this list is complete up to
     fields: dict[str, Any] = {
         "revocations": [{"certificate_id": r.certificate_id, "reason": r.reason, "revoked_at": r.revoked_at,
                          "ledger_seq": r.ledger_seq} for r in revs],
         "next_since": revs[-1].ledger_seq if revs else since,
+        "ledger_head": {"seq": head.seq, "hash": head.hash},
         "produced_at": format_recorded_at(now), "next_update": format_recorded_at(now + timedelta(seconds=ttl_s)),
     }
     return {**fields, "jws": jws.sign(fields, typ=jws.TYP_REVOCATIONS, keystore=keystore)}

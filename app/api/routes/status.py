@@ -53,9 +53,16 @@ class RevocationOut(BaseModel):
     ledger_seq: int
 
 
+class LedgerHeadOut(BaseModel):
+    seq: int
+    hash: str
+
+
 class RevocationListOut(BaseModel):
     revocations: list[RevocationOut]
     next_since: int
+    ledger_head: LedgerHeadOut = Field(description="the ledger head the list was cut at (a poller that saw a "
+                                                    "later head is being shown an older ledger)")
     produced_at: str
     next_update: str
     jws: str
