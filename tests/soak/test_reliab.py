@@ -267,3 +267,86 @@ def send_round(srv: Server, certs: dict[int, dict[str, Any]], robots: dict[int, 
         t.join(120)
     for i in certs:
         seq[i] += BATCH
+
+
+REVOKE_AFTER_BATCH = 12  # robots with i % 3 == 0 are revoked by hand after this batch of theirs
+
+
+def run_with_manual_revokes(srv: Server, fleet: str, certs: dict[int, dict[str, Any]], robots: dict[int, str],
+                            acks: Acks) -> None:
+    """Robots send their scripts; right after batch REVOKE_AFTER_BATCH, every third mission is revoked by hand
+    (from the robot's own thread, so the revocation's place among that robot's evidence is deterministic)."""
+    deadline = time.monotonic() + 600
+
+    def robot(i: int) -> None:
+        tuples = script(i, certs[i], TUPLES)
+        cid = certs[i]["id"]
+        for n, k in enumerate(range(0, len(tuples), BATCH)):
+            batch = tuples[k:k + BATCH]
+            r = post_until_acked(srv, robots[i], f"/v1/certificates/{cid}/evidence", {"tuples": batch}, 202, acks,
+                                 deadline)
+            if r is not None and r.status_code == 202:
+                with acks.lock:
+                    acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
+            if n == REVOKE_AFTER_BATCH and i % 3 == 0:
+                post_until_acked(srv, fleet, f"/v1/certificates/{cid}/revoke", {"comment": "soak"}, 200, acks,
+                                 deadline)
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in certs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(600)
+
+
+def test_manual_revocations_while_the_worker_lags_keep_the_ledger_order(tmp_path: Path, soak_report: Any) -> None:
+    reference = Server(tmp_path / "reference").start()
+    try:
+        fleet, auditor = reference.token("fleet"), reference.token("auditor")
+        certs = admit_all(reference, fleet)
+        tokens = robot_tokens(reference, [f"soak-r{i}" for i in certs])
+        run_with_manual_revokes(reference, fleet, certs, {i: tokens[f"soak-r{i}"] for i in certs}, Acks())
+        want_final, want_transitions = outcome(reference, auditor, certs)
+    finally:
+        reference.stop()
+    assert any(f[1] == "manual" for f in want_final.values())
+
+    srv = Server(tmp_path / "ca").start("--no-worker")  # the worker lags: it is not running at all
+    worker: subprocess.Popen[bytes] | None = None
+    kills = 0
+    try:
+        fleet, auditor = srv.token("fleet"), srv.token("auditor")
+        certs = admit_all(srv, fleet)
+        tokens = robot_tokens(srv, [f"soak-r{i}" for i in certs])
+        acks = Acks()
+        run_with_manual_revokes(srv, fleet, certs, {i: tokens[f"soak-r{i}"] for i in certs}, acks)
+        assert not acks.errors, acks.errors[:5]
+        with srv.client(auditor) as c:
+            lag = c.get("/v1/ledger/head").json()["seq"]
+        for _ in range(KILLS):  # then a worker catches up, killed a few times on the way
+            worker = subprocess.Popen([VERIROS, "worker", "--data-dir", str(srv.data_dir)],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            time.sleep(random.Random(kills).uniform(1.0, 2.5))
+            worker.send_signal(signal.SIGKILL)
+            worker.wait(30)
+            kills += 1
+        worker = subprocess.Popen([VERIROS, "worker", "--data-dir", str(srv.data_dir)], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+        got_final, got_transitions = outcome(srv, auditor, certs)
+        assert got_final == want_final
+        assert got_transitions == want_transitions, "status changes differ from the run with a live worker"
+        v = ledger_ok(srv, auditor)
+        assert v["ok"] is True, v
+        soak_report["worker_lag_manual_revoke"] = {
+            "missions": MISSIONS, "tuples": MISSIONS * TUPLES, "manual_revocations": sum(
+                1 for f in got_final.values() if f[1] == "manual"),
+            "entries_behind_the_worker": lag, "worker_kills": kills,
+            "final": {f"{s}/{r}": sum(1 for f in got_final.values() if f[:2] == (s, r))
+                      for s, r in {f[:2] for f in got_final.values()}},
+            "status_changes": sum(len(t) for t in got_transitions.values()),
+        }
+    finally:
+        if worker is not None and worker.poll() is None:
+            worker.send_signal(signal.SIGTERM)
+            worker.wait(30)
+        srv.stop()
