@@ -73,7 +73,9 @@ def test_an_endless_url_or_header_is_cut_off_without_stalling_others(limited: Se
         answer = read_all(s)
         s.close()
         assert answer.startswith(b"HTTP/1.1 " + status), answer[:200]
-        assert time.monotonic() - started < 5
+        took = time.monotonic() - started
+        print(f"\n{status.decode()} after {took * 1000:.0f} ms; /healthz {health_latency(limited) * 1000:.0f} ms")
+        assert took < 5
         assert health_latency(limited) < 2
     assert "limit head_size" in limited.log_path.read_text()
 
@@ -199,6 +201,8 @@ def test_a_process_stopped_holding_the_write_lock_gets_quick_503s_and_health_kee
         health = json.loads(probe.stdout)
         for t in threads:
             t.join(60)
+        print(f"\nstopped writer: 60 admissions answered 503 in at most {max(d for _, d, _ in results):.2f} s, "
+              f"/healthz at most {max(health) * 1000:.0f} ms")  # the figures quoted in docs/security.md
         assert max(health) < 2, health
         assert len(results) == 60 and {code for code, _, _ in results} == {503}
         assert max(d for _, d, _ in results) < 15  # lock wait 5 s, plus queueing on a busy 2-core machine
