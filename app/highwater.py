@@ -199,11 +199,19 @@ class HighWaterKeeper:
         return wrote
 
     def _loop(self) -> None:
+        failing = False
         while not self._stop.wait(self.every_s):
             try:
                 self.tick()
             except Exception:  # noqa: BLE001 - e.g. the key store in alarm: retried next tick, health reports keys
-                log.warning("could not raise the high-water mark", exc_info=True)
+                if not failing:  # once per outage, not once a second
+                    log.warning("could not raise the high-water mark (retrying every %g s)", self.every_s,
+                                exc_info=True)
+                failing = True
+            else:
+                if failing:
+                    log.warning("high-water mark raised again")
+                failing = False
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the thread and write the final head."""
