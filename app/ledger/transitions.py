@@ -98,11 +98,10 @@ def revoke_certificate(conn: Connection, cert_id: str, now: datetime, *, reason:
     If that evidence already revokes the certificate, it keeps that reason and no manual revocation is
     written. Returns False when nothing was written (it was revoked already).
     """
+    meta = cert_meta(conn, cert_id)                     # NotFound for an unknown id
     stored = repo.load_status(conn, cert_id)
     if stored is None:
-        cert_meta(conn, cert_id)
         raise NotFound(f"certificate {cert_id} has no status", field="id")
-    meta = cert_meta(conn, cert_id)
     state = rules.state_from_json(json.loads(stored.state_json))
     transitions: list[Transition] = []
     backlog = pending_evidence(conn, cert_id, max(repo.worker_cursor(conn)[0], state.applied_through))

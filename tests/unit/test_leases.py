@@ -7,8 +7,8 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from dataclasses import replace
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 from app import leases
@@ -17,10 +17,16 @@ from app.policy.worker import PolicyWorker
 
 
 class Mono:
-    def __init__(self) -> None:
-        self.t = 1000.0
+    """A worker clock: wall time `offset_s` from the real one, and a monotonic reading moved by hand."""
 
-    def __call__(self) -> float:
+    def __init__(self, offset_s: float = 0.0) -> None:
+        self.t = 1000.0
+        self.offset_s = offset_s
+
+    def now(self) -> datetime:
+        return datetime.now(timezone.utc) + timedelta(seconds=self.offset_s)
+
+    def monotonic(self) -> float:
         return self.t
 
 
@@ -59,9 +65,9 @@ def test_a_standby_takes_over_after_a_wall_clock_step_back_within_one_lease_peri
     holder = PolicyWorker(engine, read, lease_s=10)  # type: ignore[arg-type]
     assert holder.ensure_lease()
     # The holder stops renewing (hung or on a host that died); the standby's wall clock is 600 s behind.
-    mono = Mono()
-    standby = PolicyWorker(engine, read, lease_s=10, clock=lambda: time.time() - 600,  # type: ignore[arg-type]
-                           monotonic=mono, holder="other-host:1:standby")
+    mono = Mono(offset_s=-600)
+    standby = PolicyWorker(engine, read, lease_s=10, clock=mono,  # type: ignore[arg-type]
+                           holder="other-host:1:standby")
     assert not standby.ensure_lease()
     mono.t += 9.5
     assert not standby.ensure_lease()  # not a whole lease period yet
@@ -75,8 +81,8 @@ def test_a_standby_takes_over_after_a_wall_clock_step_back_within_one_lease_peri
 def test_a_renewing_holder_is_never_taken_over(tmp_path: Path) -> None:
     engine, read = engines(tmp_path)
     mono_a, mono_b = Mono(), Mono()
-    a = PolicyWorker(engine, read, lease_s=9, monotonic=mono_a)  # type: ignore[arg-type]
-    b = PolicyWorker(engine, read, lease_s=9, monotonic=mono_b, holder="other-host:1:b")  # type: ignore[arg-type]
+    a = PolicyWorker(engine, read, lease_s=9, clock=mono_a)  # type: ignore[arg-type]
+    b = PolicyWorker(engine, read, lease_s=9, clock=mono_b, holder="other-host:1:b")  # type: ignore[arg-type]
     assert a.ensure_lease()
     for _ in range(10):
         mono_a.t += 3
