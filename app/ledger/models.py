@@ -22,6 +22,10 @@ class LedgerRow(SQLModel, table=True):
     """One chained ledger entry; `body` is its RFC 8785 text (see app/ledger/hashing.py)."""
 
     __tablename__ = "ledger_entries"
+    __table_args__ = (  # migration 0006: a certificate's non-evidence entries (the dashboard's status history)
+        Index("ix_ledger_entries_certificate_history", "certificate_id", "seq",
+              sqlite_where=text("kind != 'evidence'")),
+    )
 
     seq: int = Field(primary_key=True, sa_column_kwargs=_PK_AS_CREATED)
     kind: str = Field(sa_type=Text)         # admission | evidence | status | revocation
