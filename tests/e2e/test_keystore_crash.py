@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -97,6 +98,16 @@ def test_a_kill_at_any_step_leaves_a_key_store_that_starts(tmp_path: Path, what:
 # ---------------------------------------------------------------------------------------------------- real serve
 
 MISSION = {"robot_id": "amr-1", "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    """A server of this test's own: these tests swap, corrupt and delete its keys, or stop it."""
+    srv = Server(tmp_path / "ca").start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 
 def admit(client: httpx.Client) -> httpx.Response:
