@@ -98,7 +98,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         startup.prepare(settings, accept_rollback=args.accept_rollback)
     except VerirosError as exc:
         return _err(f"refusing to start: {getattr(exc, 'detail', exc.message)}")
-    app = create_app(settings, run_worker=not args.no_worker, accept_rollback=args.accept_rollback)
+    app = create_app(settings, run_worker=False, accept_rollback=args.accept_rollback)
+    if not args.no_worker:  # the worker runs in a supervised child process, out of the API's GIL
+        from app.worker_process import attach
+
+        attach(app, settings.database_url, poll_s=settings.worker_poll_s)
     limits = http_limits.Limits(max_connections=args.max_connections, head_timeout_s=args.head_timeout_s)
     # uvicorn's own access log is off: the app writes one JSON line per request (app/accesslog.py) instead.
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,
@@ -260,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     _data_dir_arg(p)
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--no-worker", action="store_true", help="do not run the policy worker in this process")
+    p.add_argument("--no-worker", action="store_true", help="do not start the policy worker process")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--tls-cert", help="PEM certificate (chain) to serve HTTPS directly")
     p.add_argument("--tls-key", help="PEM private key for --tls-cert")
@@ -319,6 +323,11 @@ def build_parser() -> argparse.ArgumentParser:
     _extract.add_arguments(p)
     _data_dir_arg(p)
     p.set_defaults(func=_extract.cmd_extract)
+
+    from app.transparency.cli import register as register_transparency  # witness serve|key, log verify
+    register_transparency(sub)
+    from app.transparency.logcli import register as register_log_key  # log key
+    register_log_key(sub)
 
     p = sub.add_parser("demo", help="run the paper's cases A, B, C end to end on a temporary service")
     p.add_argument("--keep", action="store_true", help="keep the temporary data directory")

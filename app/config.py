@@ -44,6 +44,9 @@ class Settings(BaseSettings):
                                        description="/readyz fails when the worker is further behind than this")
     ready_max_lag_s: float = Field(default=60.0, ge=0,
                                    description="/readyz fails when the oldest unapplied entry is older than this")
+    log_origin: str | None = Field(default=None, description="Checkpoint origin and log key name (SPEC §13).")
+    checkpoint_interval_ms: int = Field(default=500, ge=1, description="Least time between two checkpoints.")
+    witnesses: str = Field(default="", description="Witnesses as 'URL VKEY' pairs separated by ';'.")
 
     @property
     def database_url(self) -> str:

@@ -16,6 +16,9 @@ from app import errors
 from app.api.responses import JSONResponse
 from app.certs.keys import KeyStoreError
 from app.extract import ExtractError
+from app.transparency.logkey import LogKeyError
+from app.transparency.monitor import MonitorError
+from app.transparency.witness import WitnessError
 
 log = logging.getLogger("veriros.api")
 
@@ -40,6 +43,10 @@ STATUS: dict[type[errors.VerirosError], int] = {
     # Signing keys unavailable or changed under the CA (SPEC's "storage unavailable"); the message never
     # carries an absolute path (KeyStoreError scrubs them; the full detail goes to the server log).
     KeyStoreError: 503,
+    # The other key files' messages name server paths: a client learns only that it broke (error id, log).
+    LogKeyError: 500,                       # the same for the transparency log's key file
+    WitnessError: 500,                      # and for a witness's (raised by `veriros witness`, never by a route)
+    MonitorError: 500,                      # `veriros log verify` only, never a route
 }
 
 

@@ -214,8 +214,22 @@ def cmd_verify(args: argparse.Namespace) -> int:
         human(args, f"INVALID: {exc.message}")
         machine(args, answer)
         return EXIT_VERIFY_FAILED
+    from app.transparency.cli import verify_log_proof  # the transparency-log proof the document carries
+
+    log_check = verify_log_proof(args, summary)
+    if log_check.note:
+        human(args, f"note: {log_check.note}")
+    if log_check.code == EXIT_VERIFY_FAILED:
+        answer.update(result="invalid", reason=log_check.message)
+        human(args, f"INVALID: {log_check.message}")
+        machine(args, answer)
+        return EXIT_VERIFY_FAILED
+    if log_check.code:
+        raise CommandError(log_check.message or "the log proof could not be checked", log_check.code)
     summary.pop("payload", None)
     answer["summary"] = summary
+    if log_check.result is not None:
+        answer["log"] = log_check.result
     kind = summary["kind"]
     if expired:
         answer["result"] = "expired"
@@ -552,6 +566,9 @@ def register(sub: Any) -> None:
                    help="also fetch and verify the certificate's signed status (exit 5 when revoked or expired); "
                         "implied by --server")
     client_args(p, token=False)
+    from app.transparency.cli import add_verify_arguments  # --log-key, --witness, --min-witnesses
+
+    add_verify_arguments(p)
     p.set_defaults(func=cmd_verify)
 
     cert = sub.add_parser("cert", help="certificates: list, show, status, revoke, recertify")
