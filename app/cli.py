@@ -64,7 +64,9 @@ def _open_db(args: argparse.Namespace, *, create: bool = True) -> Any:
             raise NoDatabase(f"no database in {settings.data_dir.resolve()}: is --data-dir (or "
                              "$VERIROS_DATA_DIR) the directory `veriros serve` uses?")
         print(f"veriros: note: created a new database in {settings.data_dir.resolve()}", file=sys.stderr)
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    from app import datadir
+
+    datadir.prepare(settings.data_dir, settings.database_url)  # 0700/0600 whatever the umask
     (upgrade if create else require_head)(settings.database_url)  # read-side commands never migrate
     return make_engine(settings.database_url)
 
@@ -76,6 +78,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from app import http_limits, startup
+    from app.errors import VerirosError
     from app.main import create_app
 
     settings = _settings(args)
@@ -90,14 +94,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     handler.setFormatter(logging.Formatter("%(message)s"))
     access.addHandler(handler)
     access.propagate = False
-    app = create_app(settings, run_worker=False)
+    try:  # refusals (unsafe modes, keys, rollback) as one line before uvicorn, not a lifespan traceback
+        startup.prepare(settings, accept_rollback=args.accept_rollback)
+    except VerirosError as exc:
+        return _err(f"refusing to start: {getattr(exc, 'detail', exc.message)}")
+    app = create_app(settings, run_worker=False, accept_rollback=args.accept_rollback)
     if not args.no_worker:  # the worker runs in a supervised child process, out of the API's GIL
         from app.worker_process import attach
 
         attach(app, settings.database_url, poll_s=settings.worker_poll_s)
+    limits = http_limits.Limits(max_connections=args.max_connections, head_timeout_s=args.head_timeout_s)
     # uvicorn's own access log is off: the app writes one JSON line per request (app/accesslog.py) instead.
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False,
-                ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key)
+                ssl_certfile=args.tls_cert, ssl_keyfile=args.tls_key, **http_limits.uvicorn_options(limits))
     return 0
 
 
@@ -164,13 +173,29 @@ def cmd_token_revoke(args: argparse.Namespace) -> int:
 
 
 def cmd_keys_rotate(args: argparse.Namespace) -> int:
-    from app.certs.keys import KeyStore
+    from app import startup
+    from app.certs.keys import JWKS_MAX_AGE_S, KeyStore
+    from app.errors import VerirosError
 
-    _open_db(args, create=False).dispose()  # a mistyped --data-dir must not become a new CA with fresh keys
-    ks = KeyStore(_settings(args).data_dir)
-    ks.ensure()
-    kid = ks.rotate()
-    print(f"new signing key {kid}; the JWKS keeps {len(ks.jwks()['keys'])} public keys")
+    try:
+        engine = _open_db(args, create=False)  # a mistyped --data-dir must not become a new CA with fresh keys
+        ks = KeyStore(_settings(args).data_dir)
+        ks.ensure(create=not startup.holds_certificates(engine))
+        engine.dispose()
+        if args.now:
+            kid = ks.rotate()
+            print(f"new signing key {kid}, signing now; the JWKS keeps {len(ks.jwks()['keys'])} public keys. "
+                  f"Verifiers holding a JWKS fetched in the last {JWKS_MAX_AGE_S} s reject what it signs until "
+                  "they refetch")
+        else:
+            r = ks.schedule_rotation(JWKS_MAX_AGE_S)
+            when = f"{r.signs_from:.0f}"
+            print(f"new signing key {r.kid}, published in the JWKS now; it signs from unix time {when} "
+                  f"(in {JWKS_MAX_AGE_S} s, the JWKS cache lifetime); `keys rotate --now` for emergencies")
+    except NoDatabase as exc:
+        return _err(str(exc))
+    except VerirosError as exc:
+        return _err(getattr(exc, "detail", exc.message))
     return 0
 
 
@@ -243,13 +268,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.add_argument("--tls-cert", help="PEM certificate (chain) to serve HTTPS directly")
     p.add_argument("--tls-key", help="PEM private key for --tls-cert")
+    p.add_argument("--max-connections", type=int, default=1000,
+                   help="open connections beyond this get 503 and are closed (default 1000)")
+    p.add_argument("--head-timeout-s", type=float, default=10.0,
+                   help="seconds a connection may take to send a request's headers (default 10)")
+    p.add_argument("--accept-rollback", action="store_true",
+                   help="start although the database is behind the signed high-water mark (a deliberate "
+                        "restore of an older copy); the mark is re-based on the database")
     p.set_defaults(func=cmd_serve)
 
     client.register(sub)  # admit, verify, cert, repair, revocations
     setup.register(sub)  # init, backup, restore
 
     keys = sub.add_parser("keys", help="signing keys").add_subparsers(dest="keys_cmd", required=True, metavar="ACTION")
-    p = keys.add_parser("rotate", help="add a new signing key; old public keys stay in the JWKS")
+    p = keys.add_parser("rotate", help="add a new signing key, published now, signing after the JWKS cache "
+                                       "lifetime; old public keys stay in the JWKS")
+    p.add_argument("--now", action="store_true", help="sign with the new key at once (emergencies: verifiers "
+                                                      "with a cached JWKS reject it until they refetch)")
     _data_dir_arg(p)
     p.set_defaults(func=cmd_keys_rotate)
 
@@ -304,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from app.datadir import UnsafeDataDir
+
     args = build_parser().parse_args(argv)
     handler: Handler = args.func
     from app.config import SettingsError
@@ -317,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     except CommandError as exc:
         return client.exit_for_error(exc)
     except SchemaNotAtHead as exc:
+        return _err(exc.message)
+    except UnsafeDataDir as exc:
         return _err(exc.message)
     except KeyboardInterrupt:
         return 130

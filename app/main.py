@@ -11,7 +11,7 @@ from fastapi import Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import app as app_pkg
-from app import docs_ui
+from app import docs_ui, startup
 from app.accesslog import AccessLog
 from app.api import errors as api_errors
 from app.api.errors import error_response
@@ -27,12 +27,13 @@ from app.api.routes import (
 )
 from app.api.strict_query import reject_unknown_query
 from app.certificates.service import Lifecycle
-from app.certs.keys import KeyStore
 from app.clock import SYSTEM, Clock
 from app.config import Settings, get_settings
-from app.db import make_engine, upgrade
+from app.db import API_LOCK_WAIT_S, make_engine
 from app.gate import parallel as gate_parallel
 from app.gate import smt
+from app.highwater import HighWaterKeeper
+from app.http_limits import EarlyAuth
 from app.ledger.core import Ledger
 from app.metrics import Metrics
 from app.policy.worker import PolicyWorker
@@ -86,24 +87,24 @@ class _TooLarge(Exception):
     pass
 
 
-def create_app(settings: Settings | None = None, *, run_worker: bool = True, clock: Clock = SYSTEM) -> FastAPI:
+def create_app(settings: Settings | None = None, *, run_worker: bool = True, clock: Clock = SYSTEM,
+               accept_rollback: bool = False) -> FastAPI:
     """The ASGI app; the lifespan builds the engines, key store, ledger, lifecycle and (optionally) the worker."""
     settings = settings or get_settings()
     metrics = Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        upgrade(settings.database_url)
-        app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE")
+        # Data directory modes, migrations, pinned keys, high-water mark (refusals name the fix).
+        prepared = startup.prepare(settings, accept_rollback=accept_rollback)
+        app.state.engine = make_engine(settings.database_url, begin="IMMEDIATE", lock_wait_s=API_LOCK_WAIT_S)
         app.state.read_engine = make_engine(settings.database_url, begin="DEFERRED")
         metrics.attach_database(app.state.read_engine)
-        keystore = KeyStore(settings.data_dir)
-        keystore.ensure()
+        keystore = prepared.keystore
         app.state.keystore = keystore
         smt.warm_up()
         gate_parallel.start(settings.gate_workers)  # Z3 worker processes, spawned in the background
-        extras: list[Any] = []
+        extras: list[Any] = [HighWaterKeeper(settings.data_dir, keystore, app.state.read_engine).start()]
         app.state.ledger = Ledger(app.state.engine, app.state.read_engine, clock=clock)
         extras.append(app.state.ledger)
         from app.transparency.service import TransparencyLog  # the Merkle log: key, checkpointer, witnesses
@@ -143,6 +144,7 @@ def create_app(settings: Settings | None = None, *, run_worker: bool = True, clo
     from app.ui.routes import install as install_dashboard  # the dashboard at /ui/ (SPEC §15)
     install_dashboard(app)
     docs_ui.install(app)
+    app.add_middleware(EarlyAuth)  # inside AccessLog, so a client leaving mid-body counts as 499
     app.add_middleware(AccessLog, metrics=metrics, fastapi_app=app, enabled=settings.access_log)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app

@@ -40,8 +40,10 @@ STATUS: dict[type[errors.VerirosError], int] = {
     errors.SchemaNotAtHead: 503,            # a server on a database it cannot use is unavailable, not broken
     UnsupportedMediaType: 415,
     ExtractError: 422,
-    # The key store's messages name server paths: a client learns only that it broke (error id, server log).
-    KeyStoreError: 500,
+    # Signing keys unavailable or changed under the CA (SPEC's "storage unavailable"); the message never
+    # carries an absolute path (KeyStoreError scrubs them; the full detail goes to the server log).
+    KeyStoreError: 503,
+    # The other key files' messages name server paths: a client learns only that it broke (error id, log).
     LogKeyError: 500,                       # the same for the transparency log's key file
     WitnessError: 500,                      # and for a witness's (raised by `veriros witness`, never by a route)
     MonitorError: 500,                      # `veriros log verify` only, never a route

@@ -15,7 +15,7 @@ from app.certs.jws import SigningKeySource
 from app.clock import SYSTEM, Clock
 from app.ledger import repository as repo
 from app.ledger.facts import LRU
-from app.ledger.hashing import VerifyResult, format_recorded_at
+from app.ledger.hashing import VerifyResult, format_recorded_at, parse_recorded_at
 from app.ledger.models import StatusView
 
 STATUS_CACHE_S = 1.0
@@ -53,6 +53,9 @@ def status_document(view: StatusView, keystore: SigningKeySource, ttl_s: int,
     Signed anew on each call; `StatusDocuments` reuses one for a short while, as OCSP responders pre-produce.
     """
     now = now or SYSTEM.now()
+    since = parse_recorded_at(view.since) if isinstance(view.since, str) else None
+    if since is not None and since > now:  # `since` (another process's clock) never after `produced_at`
+        now = since
     fields: dict[str, Any] = {
         "certificate_id": view.certificate_id, "status": view.status, "reason": view.reason,
         "property_id": view.property_id, "since": view.since, "evaluated_through": view.evaluated_through,
@@ -67,10 +70,12 @@ def revocation_document(conn: Connection, since: int, limit: int, keystore: Sign
     """Signed list of revocations after ledger seq `since`, oldest first; `next_since` continues it."""
     now = now or SYSTEM.now()
     revs = repo.revocations(conn, since, limit)
+    head = repo.head(conn)  # same read transaction: the head this list is complete up to
     fields: dict[str, Any] = {
         "revocations": [{"certificate_id": r.certificate_id, "reason": r.reason, "revoked_at": r.revoked_at,
                          "ledger_seq": r.ledger_seq} for r in revs],
         "next_since": revs[-1].ledger_seq if revs else since,
+        "ledger_head": {"seq": head.seq, "hash": head.hash},
         "produced_at": format_recorded_at(now), "next_update": format_recorded_at(now + timedelta(seconds=ttl_s)),
     }
     return {**fields, "jws": jws.sign(fields, typ=jws.TYP_REVOCATIONS, keystore=keystore)}

@@ -8,7 +8,10 @@ So the statuses after any crash are those of an uninterrupted run.
 
 One worker per database: the `policy_worker` row holds a lease (holder id, expiry). A worker works only while
 it holds the lease and renews it every `lease_s / 3`; others wait and take over once it lapses (a stopped
-worker releases it at once). The write transaction re-checks holder and cursor, so even a worker that lost
+worker releases it at once), once its holder is a dead process on this host, or once it has not been renewed
+for `lease_s` on the waiting worker's monotonic clock. No wall clock decides (a step of the clock can
+neither keep a dead lease alive nor end a live one; see app/leases.py); the worker's own belief that it holds
+the lease is on its monotonic clock too. The write transaction re-checks holder and cursor, so even a worker that lost
 its lease while computing cannot commit a stale pass. Status rows carry a version: a manual revocation that
 lands between the read and the write makes the pass roll back and recompute.
 
@@ -21,26 +24,23 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import socket
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from decimal import Decimal
 
 from sqlalchemy.engine import Connection, Engine
 
+from app import leases
 from app.clock import SYSTEM, Clock
 from app.ledger import repository as repo
 from app.ledger.facts import CertFacts, CertMeta
-from app.ledger.hashing import LedgerEntry, format_recorded_at, parse_recorded_at
+from app.ledger.hashing import LedgerEntry, format_recorded_at
 from app.ledger.ingest import KIND_EVIDENCE, AppendListeners
 from app.ledger.models import StoredStatus
 from app.ledger.status import state_text
-from app.ledger.transitions import apply_transitions
+from app.ledger.transitions import apply_transitions, evidence_observation
 from app.policy import rules
 from app.policy.rules import Observation, Transition
 
@@ -59,14 +59,7 @@ class PassResult:
 
 def observation(entry: LedgerEntry, *, with_time: bool) -> Observation:
     """An evidence entry as the policy sees it (wall-clock receipt time only when staleness needs it)."""
-    b = json.loads(entry.body_text)
-    c = b.get("counters") or {}
-    rob = b.get("robustness")
-    return Observation(
-        ledger_seq=entry.seq, property_id=b["property_id"], t=Decimal(b["t"]),
-        robustness=None if rob is None else Decimal(rob), failures=int(c.get("failures", 0)),
-        trials=int(c.get("trials", 0)), config_sha256=b.get("config_sha256"),
-        recorded_at=parse_recorded_at(entry.recorded_at) if with_time else None)
+    return evidence_observation(entry, with_time=with_time)
 
 
 class PolicyWorker:
@@ -84,8 +77,10 @@ class PolicyWorker:
         self.lease_s = lease_s
         self.batch = batch
         self.timer_every_s = timer_every_s
-        self.holder = holder or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.holder = holder or str(leases.this_process())
         self.clock = clock
+        self._seen: tuple[str | None, float, str | None] | None = None  # the other holder's row, as last read
+        self._seen_since = 0.0  # when (monotonic) it was first read unchanged
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -170,19 +165,42 @@ class PolicyWorker:
         return self.clock.now().timestamp()
 
     def has_lease(self) -> bool:
-        """Whether this worker holds the lease (by its clock)."""
-        return self._now_s() < self._lease_until
+        """Whether this worker holds the lease (by its monotonic clock)."""
+        return self.clock.monotonic() < self._lease_until
 
     def ensure_lease(self) -> bool:
         """Take or renew the lease when a third of it has passed; True while this worker holds it."""
-        now = self._now_s()
-        if now < self._lease_until - 2 * self.lease_s / 3:
+        mono = self.clock.monotonic()
+        if mono < self._lease_until - 2 * self.lease_s / 3:
             return True
+        now = self._now_s()
+        heartbeat = format_recorded_at(datetime.fromtimestamp(now, timezone.utc))
         with self.engine.begin() as conn:
-            ok = repo.try_lease(conn, self.holder, now, now + self.lease_s,
-                                format_recorded_at(datetime.fromtimestamp(now, timezone.utc)))
-        self._lease_until = now + self.lease_s if ok else 0.0
+            # `now=0`: never judge another holder's expiry by this host's wall clock (lease_until is only
+            # informational); a lapsed lease is one nobody renewed, see _may_take_over.
+            ok = repo.try_lease(conn, self.holder, 0.0, now + self.lease_s, heartbeat)
+            if not ok:
+                row = leases.lease_row(conn)
+                if self._may_take_over(row, mono):
+                    ok = leases.take_over(conn, self.holder, row, now + self.lease_s, heartbeat)
+        self._lease_until = mono + self.lease_s if ok else 0.0
+        if ok:
+            self._seen = None
         return ok
+
+    def _may_take_over(self, row: tuple[str | None, float, str | None], mono: float) -> bool:
+        """Whether another holder's unexpired-looking lease is in fact dead (see the module docstring)."""
+        if leases.holder_is_dead(row[0]):
+            log.warning("worker lease holder %s is a dead process on this host; taking over", row[0])
+            return True
+        if row != self._seen:
+            self._seen, self._seen_since = row, mono
+            return False
+        if mono - self._seen_since >= self.lease_s:
+            log.warning("worker lease holder %s has not renewed for %.0f s (monotonic); taking over", row[0],
+                        mono - self._seen_since)
+            return True
+        return False
 
     # ------------------------------------------------------------------------------------------------ passes
 
@@ -236,6 +254,8 @@ class PolicyWorker:
         for e in entries:
             if e.kind != KIND_EVIDENCE or e.certificate_id is None:
                 continue
+            if e.seq <= states[e.certificate_id].applied_through:
+                continue  # folded in already, by a manual revocation ahead of this pass
             meta = metas[e.certificate_id]
             obs = observation(e, with_time=meta.policy.stale_after_s is not None)
             states[e.certificate_id], tr = rules.observe(meta.policy, states[e.certificate_id], obs)
@@ -265,11 +285,11 @@ class PolicyWorker:
     def _fence(self, wc: Connection, cursor: int) -> None:
         """Inside the write transaction: still our lease (renewed here) and nobody moved the cursor."""
         now = self._now_s()
-        if not repo.try_lease(wc, self.holder, now, now + self.lease_s,
+        if not repo.try_lease(wc, self.holder, 0.0, now + self.lease_s,
                               format_recorded_at(datetime.fromtimestamp(now, timezone.utc))):
             self._lease_until = 0.0
             raise _Retry()
-        self._lease_until = now + self.lease_s
+        self._lease_until = self.clock.monotonic() + self.lease_s
         if repo.worker_cursor(wc)[0] != cursor:
             raise _Retry()
 

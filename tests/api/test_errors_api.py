@@ -68,7 +68,7 @@ def test_a_key_store_failure_during_admission_names_no_server_path(client: TestC
     monkeypatch.setattr(jws, "sign_encoded", broken)
     r = client.post("/v1/admissions", content=json.dumps(cases["A"]["request"]),
                     headers={**auth("fleet"), "Content-Type": "application/json"})
-    assert r.status_code == 500
+    assert r.status_code == 503 and r.headers["retry-after"]  # keys unavailable: storage unavailable
     err = r.json()["error"]
-    assert err["code"] == "internal_error" and err["error_id"] and "/var/lib" not in r.text
+    assert err["code"] == "key_store_error" and "/var/lib" not in r.text
     assert client.get("/v1/certificates", headers=auth("fleet")).json()["certificates"] == []  # nothing stored

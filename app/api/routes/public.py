@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import text
 from starlette.responses import Response
 
 import app as app_pkg
-from app.api.deps import KeyStoreDep, ReadSessionDep
+from app.api.deps import KeyStoreDep
+from app.api.errors import error_response
 from app.api.responses import JSONResponse
 from app.api.schemas import HealthResponse, JwksResponse
+from app.certs.keys import JWKS_MAX_AGE_S
 
 router = APIRouter(tags=["public"])
 
@@ -18,12 +19,19 @@ router = APIRouter(tags=["public"])
 @router.get("/.well-known/jwks.json", response_model=JwksResponse)
 def jwks(keystore: KeyStoreDep) -> Response:
     """Every public key the CA has signed with (RFC 7517); old keys stay so old certificates verify."""
-    return JSONResponse(keystore.jwks(), headers={"Cache-Control": "max-age=300"})
+    return JSONResponse(keystore.jwks(), headers={"Cache-Control": f"max-age={JWKS_MAX_AGE_S}"})
 
 
 @router.get("/healthz", response_model=HealthResponse)
-def healthz(session: ReadSessionDep) -> Response:
-    session.exec(text("SELECT 1"))  # type: ignore[call-overload]
+async def healthz(request: Request, keystore: KeyStoreDep) -> Response:
+    # On the event loop, not the thread pool: a writer stuck elsewhere may tie up every worker thread for a
+    # few seconds, and liveness must still answer. A WAL read never waits for the write lock.
+    with request.app.state.read_engine.connect() as conn:
+        conn.exec_driver_sql("SELECT 1")
+    problem = keystore.problem()  # a key changed or vanished under the running CA: not healthy
+    if problem is not None:
+        return error_response(503, "key_store_error", f"signing key store alarm: {problem}",
+                              headers={"Retry-After": "5"})
     return JSONResponse({"status": "ok", "version": app_pkg.__version__})
 
 

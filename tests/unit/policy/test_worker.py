@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from datetime import timedelta
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -213,9 +212,12 @@ def test_a_lapsed_lease_is_taken_over_and_the_old_holder_is_fenced(env: Env) -> 
     cert = env.admit("r1")
     w1 = env.worker(lease_s=30)
     w1.run_once()
-    later = env.worker(lease_s=30, clock=ManualClock(env.clock.now() + timedelta(seconds=60)))
+    later_clock = ManualClock(env.clock.now())
+    later = env.worker(lease_s=30, clock=later_clock)
     env.post(cert, [timing(1, "0")])
-    assert later.run_once().entries > 0  # w1's lease has lapsed on `later`'s clock
+    assert later.run_once().entries == 0  # w1 holds the lease ...
+    later_clock.advance(30)  # ... and has not renewed it for a whole lease period on `later`'s monotonic clock
+    assert later.run_once().entries > 0
     env.post(cert, [timing(2, "0")])
     assert w1.has_lease()              # w1's clock has not moved: it still believes it holds the lease ...
     assert w1.run_once().entries == 0  # ... but the write transaction's fence refuses it
@@ -242,7 +244,9 @@ def test_a_manual_revocation_during_a_pass_wins(env: Env, monkeypatch: pytest.Mo
     st = env.status(cert)
     assert (st.status, st.reason) == ("revoked", "manual")
     _, entries, _ = env.snapshot()
-    assert [(k, json.loads(b)["reason"]) for k, _, b in entries] == [("revocation", "manual")]
+    # The failing tuple was in the ledger before the revocation: it degrades first (SPEC §7, ledger order).
+    assert [(k, json.loads(b)["reason"]) for k, _, b in entries] == [("status", "robustness"),
+                                                                      ("revocation", "manual")]
 
 
 def test_stale_evidence_timer(env: Env) -> None:
