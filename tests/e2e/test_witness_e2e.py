@@ -64,8 +64,7 @@ class WitnessProcess:
 
 def prepare_ca(data_dir: Path) -> str:
     """A CA data directory with its database and log key; returns the log's verifier key."""
-    subprocess.run([VERIROS, "token", "create", "--role", "fleet", "--data-dir", str(data_dir)], capture_output=True,
-                   timeout=60, check=True)
+    subprocess.run([VERIROS, "init", "--data-dir", str(data_dir)], capture_output=True, timeout=60, check=True)
     out = subprocess.run([VERIROS, "log", "key", "--data-dir", str(data_dir)], capture_output=True, text=True,
                          timeout=60, check=True)
     return out.stdout.strip()
