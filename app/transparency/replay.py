@@ -77,8 +77,14 @@ class ReplaySummary:
                 "pending_caused_by": self.pending[:20]}
 
 
-def _body_of(tr: Transition) -> str:
-    return canonical_body(ledger_value(tr.body()))
+_NO_ACTOR = object()
+
+
+def _body_of(tr: Transition, actor: Any = _NO_ACTOR) -> str:
+    """The entry the rules produce for `tr`; with `actor` (SPEC §14: who asked, null for the worker) as entries
+    written since the audit trail carry it, without it as older entries were written."""
+    body = tr.body() if actor is _NO_ACTOR else {**tr.body(), "actor": actor}
+    return canonical_body(ledger_value(body))
 
 
 class PolicyReplay:
@@ -175,7 +181,7 @@ class PolicyReplay:
                 raise BadEntry(seq, f"a stale-evidence change while the change caused by seq {cert.expected[0][0]} "
                                "is still unwritten")
             cert.state, tr_ = rules.check_stale(cert.policy, cert.state, parse_recorded_at(recorded_at))
-            tr = self._expect_same(seq, kind, tr_, body_text, "the stale-evidence timer")
+            tr = self._expect_same(seq, kind, tr_, body_text, "the stale-evidence timer", by_request=False)
         elif cause_kind in ("manual", "recertify"):
             detail = body.get("detail") or {}
             if not isinstance(detail, dict):
@@ -187,7 +193,7 @@ class PolicyReplay:
             status, why, pid = cert.recorded
             stored = replace(cert.state, status=status, reason=why, property_id=pid)
             cert.state, tr_ = rules.revoke(stored, reason, cause, detail)
-            tr = self._expect_same(seq, kind, tr_, body_text, f"a {cause_kind} revocation")
+            tr = self._expect_same(seq, kind, tr_, body_text, f"a {cause_kind} revocation", by_request=True)
             cert.expected.clear()  # recomputed on the revoked state by the worker: no further changes
         else:
             raise BadEntry(seq, f"a {kind} entry with an unknown cause {cause!r}")
@@ -207,17 +213,26 @@ class PolicyReplay:
                                f"answers seq {caused_by} instead")
             raise BadEntry(seq, f"a status change caused by evidence seq {caused_by}, but the rules produce none "
                            f"there (the next one is caused by seq {want_seq})")
-        self._expect_same(seq, kind, tr, body_text, f"evidence seq {want_seq}")
+        self._expect_same(seq, kind, tr, body_text, f"evidence seq {want_seq}", by_request=False)
         cert.expected.popleft()
         self._last_answered = max(self._last_answered, want_seq)
         return tr
 
     @staticmethod
-    def _expect_same(seq: int, kind: str, tr: Transition | None, body_text: str, what: str) -> Transition:
+    def _expect_same(seq: int, kind: str, tr: Transition | None, body_text: str, what: str, *,
+                     by_request: bool) -> Transition:
         if tr is None:
             raise BadEntry(seq, f"{what} changes nothing under the policy rules, yet the log records a change")
+        recorded = json.loads(body_text)
+        actor: Any = _NO_ACTOR
+        if "actor" in recorded:
+            # Who asked is not the rules' to derive: a request's caller is taken as recorded (an object, or null
+            # for the worker's own changes); a change the rules make by themselves must name nobody.
+            actor = recorded["actor"] if by_request else None
+            if by_request and actor is not None and not isinstance(actor, dict):
+                raise BadEntry(seq, f"{what} whose actor is neither an object nor null")
         try:
-            want = _body_of(tr)
+            want = _body_of(tr, actor)
         except CanonicalError as exc:  # pragma: no cover - the rules only produce canonical values
             raise BadEntry(seq, f"the expected change cannot be written canonically: {exc}") from None
         want_kind = KIND_REVOCATION if tr.status == rules.REVOKED else KIND_STATUS

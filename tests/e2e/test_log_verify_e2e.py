@@ -107,7 +107,7 @@ def test_log_verify_audits_a_real_ca_and_finds_a_rewritten_entry_at_its_seq(own_
     target = next(e["seq"] for e in entries if e["kind"] == "evidence" and e["body"]["robustness"] == "0")
     server.stop()
     _rewrite(server.data_dir / "veriros.db", target, {"robustness": "9"})
-    server.start()
+    server.start("--accept-rollback")  # past the CA's own high-water refusal, as whoever rewrote it would
     chain = server.cli("ledger", "verify", "--data-dir", str(server.data_dir))
     assert chain.returncode == 0  # the re-hashed chain is self-consistent: the chain alone does not see it
 

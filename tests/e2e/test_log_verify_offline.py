@@ -81,9 +81,12 @@ def test_status_log_proofs_are_checked_offline(ca_with_witness: Any, tmp_path: P
     good = tmp_path / "status.json"
     good.write_text(json.dumps(status))
 
-    code, out = _verify(srv, good, *keys, "--min-witnesses", "1")
-    assert code == 0 and out.startswith("VALID: "), out
-    assert json.loads(out.split("VALID: ", 1)[1].splitlines()[0])["log"]["witnesses"] == [witness.vkey.split("+")[0]]
+    checked = srv.cli("verify", str(good), "--jwks", str(tmp_path / "jwks.json"), *keys, "--min-witnesses", "1",
+                      "--json")
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    answer_json = json.loads(checked.stdout)  # the status is degraded: verified, and said so
+    assert answer_json["result"] == "degraded"
+    assert answer_json["log"]["witnesses"] == [witness.vkey.split("+")[0]]
 
     other = load_or_create_key(tmp_path / "other-witness").verifier.vkey
     code, out = _verify(srv, good, *keys, "--witness", other, "--min-witnesses", "2")
@@ -119,7 +122,7 @@ def test_status_log_proofs_are_checked_offline(ca_with_witness: Any, tmp_path: P
     # The certificate answer itself verifies against its admission entry.
     (tmp_path / "cert.json").write_text(json.dumps(answer))
     code, out = _verify(srv, tmp_path / "cert.json", "--log-key", log_key)
-    assert code == 0 and out.startswith("VALID: "), out
+    assert code == 0 and out.startswith("VALID certificate"), out
 
     # Without --log-key nothing is claimed about the log; with it, a document without a proof fails.
     code, out = _verify(srv, good)

@@ -79,7 +79,9 @@ def _tree_from_bundles(anyone: httpx.Client, size: int) -> merkle.MemoryTree:
 def test_sigkill_between_append_and_checkpoint(tmp_path: Path) -> None:
     ca_dir, w_dir = tmp_path / "ca", tmp_path / "witness"
     boot = Server(ca_dir)
-    fleet_token = boot.token("fleet")  # creates the CA's database
+    init = boot.cli("init", "--data-dir", str(ca_dir))  # keys and database, as an operator starts
+    assert init.returncode == 0, init.stderr
+    fleet_token = boot.token("fleet")
     log_key = boot.cli("log", "key", "--data-dir", str(ca_dir))
     assert log_key.returncode == 0, log_key.stderr
     vkey = log_key.stdout.strip()

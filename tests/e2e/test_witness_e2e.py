@@ -70,9 +70,9 @@ def prepare_ca(data_dir: Path) -> str:
     return out.stdout.strip()
 
 
-def start_ca(data_dir: Path, witness: WitnessProcess) -> Server:
+def start_ca(data_dir: Path, witness: WitnessProcess, *extra: str) -> Server:
     return Server(data_dir, env={"VERIROS_WITNESSES": f"{witness.url} {witness.vkey}",
-                                 "VERIROS_CHECKPOINT_INTERVAL_MS": "50"}).start()
+                                 "VERIROS_CHECKPOINT_INTERVAL_MS": "50"}).start(*extra)
 
 
 def admit(srv: Server, n: int = 1) -> int:
@@ -154,7 +154,9 @@ def test_a_witness_refuses_the_ca_after_its_database_is_replaced_by_an_older_cop
     assert witness.size(origin) == n2 > n1
 
     copy_db(tmp_path / "backup", ca_dir)  # roll the CA back
-    srv = start_ca(ca_dir, witness)
+    # The CA's own high-water mark refuses this start; an operator (or an attacker holding the data directory)
+    # overrides it, and the witness must still catch the rollback.
+    srv = start_ca(ca_dir, witness, "--accept-rollback")
     try:
         assert head(srv) == n1
         n3 = admit(srv)  # the rolled-back CA still issues...
