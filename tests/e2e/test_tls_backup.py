@@ -158,6 +158,13 @@ def test_restore_drill_backup_under_load(server: Server, tmp_path: Path) -> None
             assert c.get("/v1/certificates").status_code == 200
         assert len([e for e in restored_entries if e["kind"] == "evidence"]) >= 1
         assert at_backup >= 20
+        # The transparency log comes back under the same log key, and a monitor finds it whole: root, chain and
+        # every status decision re-derived.
+        log_key = server.cli("log", "key", "--data-dir", str(server.data_dir)).stdout.strip()
+        assert srv2.cli("log", "key", "--data-dir", str(restored)).stdout.strip() == log_key
+        monitor = srv2.cli("log", "verify", "--server", srv2.url, "--log-key", log_key, "--json",
+                           "--token", auditor2, "--state", str(tmp_path / "monitor.json"))
+        assert monitor.returncode == 0 and json.loads(monitor.stdout)["ok"] is True, monitor.stdout + monitor.stderr
     finally:
         srv2.stop()
 
