@@ -8,6 +8,7 @@ delivers every tuple exactly once when the CA is back.
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import subprocess
 import sys
@@ -272,7 +273,8 @@ def test_a_4xx_stops_the_bridge_with_the_tuples_kept(server: Server, tmp_path: P
     # Offline start from files, then the CA refuses the evidence (another robot's token): exit 3, tuples kept.
     out = bridge(*replay_args(bag, server, other_robot, cert["id"], tmp_path / "spool2", "--certificate-file",
                               str(f), "--jwks", str(jwks)))
-    assert out.returncode == 3 and "403" in out.stderr and "10 tuples left" in out.stderr
+    # How many it spooled before the refusal came back depends on timing; what it read is kept, never lost.
+    assert out.returncode == 3 and "403" in out.stderr and re.search(r"\b([1-9]|10) tuples left in ", out.stderr)
     out = bridge(*replay_args(bag, server, robot, cert["id"], tmp_path / "spool2", "--certificate-file", str(f),
                               "--jwks", str(jwks)))
     assert out.returncode == 0 and summary(out)["acknowledged"] == 10
