@@ -20,7 +20,8 @@ ENV_PREFIX = "VERIROS_"
 # Variables read by the clients, the bridge and the test/benchmark harnesses, not by the server's Settings.
 CLIENT_ENV = frozenset({"VERIROS_TOKEN", "VERIROS_TOKEN_FILE", "VERIROS_SERVER", "VERIROS_CACERT",
                         "VERIROS_SPOOL_DIR"})
-HARNESS_PREFIXES = ("VERIROS_SOAK", "VERIROS_FUZZ_", "VERIROS_BENCH", "VERIROS_TEST_", "VERIROS_BRIDGE_")
+HARNESS_PREFIXES = ("VERIROS_SOAK", "VERIROS_FUZZ_", "VERIROS_BENCH", "VERIROS_TEST_", "VERIROS_BRIDGE_", "VERIROS_ROS_",
+                    "VERIROS_CHROMIUM")
 
 
 class Settings(BaseSettings):

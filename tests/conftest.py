@@ -25,10 +25,10 @@ from app.main import create_app
 from tests.support import CASES
 
 # Hypothesis: `ci`, the default (`make test`, .ci/run), is derandomized: the same examples every run, so a red
-# run is reproducible and a green one stays green. `VERIROS_HYPOTHESIS_PROFILE=dev` explores new examples.
+# run is reproducible and a green one stays green. `HYPOTHESIS_PROFILE=dev` explores new examples.
 hypothesis_settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
 hypothesis_settings.register_profile("dev", deadline=None)
-hypothesis_settings.load_profile(os.environ.get("VERIROS_HYPOTHESIS_PROFILE", "ci"))
+hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session")
