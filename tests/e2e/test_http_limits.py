@@ -203,7 +203,10 @@ def test_a_process_stopped_holding_the_write_lock_gets_quick_503s_and_health_kee
             t.join(60)
         print(f"\nstopped writer: 60 admissions answered 503 in at most {max(d for _, d, _ in results):.2f} s, "
               f"/healthz at most {max(health) * 1000:.0f} ms")  # the figures quoted in docs/security.md
-        assert max(health) < 2, health
+        # The first probe can queue behind the burst of 60 admissions being parsed on two cores (4.8 s once in a
+        # clean CI run, every later probe ~30 ms); the stall itself, the lock waits that follow, must not hold
+        # health up (it did for 38.6 s).
+        assert health[0] < 10 and max(health[1:]) < 2, health
         assert len(results) == 60 and {code for code, _, _ in results} == {503}
         assert max(d for _, d, _ in results) < 15  # lock wait 5 s, plus queueing on a busy 2-core machine
         assert all(ra for _, _, ra in results)
