@@ -92,6 +92,7 @@ class TransparencyLog:
     def from_settings(cls, settings: Any, engine: Engine, read_engine: Engine,
                       metrics_registry: Any | None = None) -> TransparencyLog:
         """The log for a data directory and its settings (key created on first use)."""
+        store.watch_engine(engine)  # before any request thread uses the engine
         return cls(engine, read_engine, load_or_create(settings.data_dir, settings.log_origin),
                    interval_ms=settings.checkpoint_interval_ms, witnesses=settings.witnesses,
                    metrics_registry=metrics_registry)

@@ -200,15 +200,22 @@ class _EdgeCache:
             got = self._d.get(str(conn.engine.url))
         return got[1] if got is not None and got[0] == size else None
 
-    def stage(self, conn: Connection, size: int, edge: Edge) -> None:
-        engine = conn.engine
+    def watch(self, engine: Any) -> None:
+        """Follow `engine`'s transactions, before it is shared between threads: SQLAlchemy's listener lists
+        must not change while another thread begins a transaction on the engine (that raised "deque mutated
+        during iteration" in an admission when the listeners were added at the first append under load)."""
         with self._lock:
             if engine not in self._engines:
                 self._engines.add(engine)
                 event.listen(engine, "begin", self._begun)
                 event.listen(engine, "commit", self._committed)
                 event.listen(engine, "rollback", self._rolled_back)
-        conn.info["tlog_edge"] = (size, edge)
+
+    def stage(self, conn: Connection, size: int, edge: Edge) -> None:
+        with self._lock:
+            watched = conn.engine in self._engines
+        if watched:  # an engine nobody watches just goes without the cache (its appends read the edge tiles)
+            conn.info["tlog_edge"] = (size, edge)
 
     def _begun(self, conn: Connection) -> None:
         conn.info.pop("tlog_edge", None)  # nothing staged by an earlier, abandoned transaction survives
@@ -230,6 +237,11 @@ class _EdgeCache:
 
 
 _EDGES = _EdgeCache()
+
+
+def watch_engine(engine: Any) -> None:
+    """Let appends on `engine` remember the tree's right edge between transactions (call at start-up)."""
+    _EDGES.watch(engine)
 
 
 def clear_caches() -> None:
