@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import base64
 import hashlib
 from decimal import Decimal
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -14,7 +12,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.certs import (
-    KeyStore,
     canonical_json,
     derive_pta,
     jobset_document,
@@ -29,19 +26,6 @@ D = Decimal
 NOW = 1765650000
 
 
-def b64url(data: bytes) -> str:
-    return base64.urlsafe_b64encode(data).rstrip(b"=").decode()
-
-
-def b64url_decode(seg: str) -> bytes:
-    return base64.urlsafe_b64decode(seg + "=" * (-len(seg) % 4))
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> KeyStore:
-    ks = KeyStore(tmp_path / "data")
-    ks.ensure()
-    return ks
 
 
 # -- canonical JSON and hashes --------------------------------------------------------------------------

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import hmac
 import json
@@ -29,24 +28,12 @@ from app.certs import (
 )
 from app.certs.keys import jwk_thumbprint
 from app.errors import VerificationFailed
+from tests.support.b64 import b64url, b64url_decode
 
 D = Decimal
 NOW = 1765650000
 
 
-def b64url(data: bytes) -> str:
-    return base64.urlsafe_b64encode(data).rstrip(b"=").decode()
-
-
-def b64url_decode(seg: str) -> bytes:
-    return base64.urlsafe_b64decode(seg + "=" * (-len(seg) % 4))
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> KeyStore:
-    ks = KeyStore(tmp_path / "data")
-    ks.ensure()
-    return ks
 
 
 # -- keys -----------------------------------------------------------------------------------------------

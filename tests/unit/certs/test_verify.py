@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import base64
 import copy
 import time
 from decimal import Decimal
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -32,19 +30,6 @@ D = Decimal
 NOW = 1765650000
 
 
-def b64url(data: bytes) -> str:
-    return base64.urlsafe_b64encode(data).rstrip(b"=").decode()
-
-
-def b64url_decode(seg: str) -> bytes:
-    return base64.urlsafe_b64decode(seg + "=" * (-len(seg) % 4))
-
-
-@pytest.fixture
-def store(tmp_path: Path) -> KeyStore:
-    ks = KeyStore(tmp_path / "data")
-    ks.ensure()
-    return ks
 
 
 # -- certificates ---------------------------------------------------------------------------------------
