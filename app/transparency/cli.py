@@ -10,20 +10,23 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-_LOG_GROUPS: dict[int, Any] = {}
+# Keyed by the subparsers object itself, weakly: an `id()` key outlives its parser, and a later parser
+# allocated at the same address would be handed the old group (argparse then refuses the duplicate action).
+_LOG_GROUPS: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
 
 
 def log_actions(subparsers: Any) -> Any:
     """The `veriros log ACTION` subparsers, created on first use (one group per top-level parser)."""
-    group = _LOG_GROUPS.get(id(subparsers))
+    group = _LOG_GROUPS.get(subparsers)
     if group is None:
         parser = subparsers.add_parser("log", help="the transparency log: its key, and a monitor that audits it")
         group = parser.add_subparsers(dest="log_cmd", required=True, metavar="ACTION")
-        _LOG_GROUPS[id(subparsers)] = group
+        _LOG_GROUPS[subparsers] = group
     return group
 
 

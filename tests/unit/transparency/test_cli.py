@@ -44,3 +44,17 @@ def test_a_key_argument_may_be_a_file(tmp_path: Path) -> None:
     vkey = Signer.generate("veriros-ca/x").verifier.vkey
     (tmp_path / "k").write_text(vkey + "\n")
     assert read_key_arg(str(tmp_path / "k")) == vkey == read_key_arg(f" {vkey} ")
+
+
+def test_a_parser_built_after_an_earlier_one_was_freed_gets_its_own_log_group() -> None:
+    # The `log` group was once cached by id(subparsers): a new parser at a freed parser's address was handed
+    # the old group and argparse (3.11+) refused `log verify` as a duplicate.
+    import gc
+
+    from app.cli import build_parser
+
+    for _ in range(50):
+        parser = build_parser()
+        assert parser.parse_args(["log", "key", "--data-dir", "d"]).log_cmd == "key"
+        del parser
+        gc.collect()
