@@ -1,11 +1,21 @@
-"""Engine and sessions. SQLite in WAL mode with a busy timeout; schema comes only from Alembic migrations."""
+"""Engines and SQL. SQLite (WAL, busy timeout) or PostgreSQL (psycopg 3); schema comes only from Alembic migrations.
+
+Writers are serialised on both: SQLite's write transactions begin with BEGIN IMMEDIATE (its one write lock),
+PostgreSQL's take a transaction-level advisory lock first (`pg_advisory_xact_lock`), so on either an append
+reads the ledger head only while no other writer of any process can append, and the chain never forks.
+
+Repository SQL is written once, with `?` placeholders, and runs through `run` (or `sql` for a raw cursor),
+which gives the driver its own paramstyle (`%s` for psycopg). Plain driver SQL, not `text()`: a statement
+costs microseconds instead of SQLAlchemy's compilation on every call (the ingest hot path makes several).
+"""
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +24,7 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import event, pool
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Connection, Dialect, Engine
 from sqlmodel import create_engine
 
 from app.errors import SchemaNotAtHead, StorageUnavailable
@@ -31,6 +41,12 @@ API_LOCK_WAIT_S = 5.0
 # A lock that keeps changing hands (normal load, however heavy) is never refused.
 WRITE_WAITERS = 4
 STALL_S = 1.0
+# One advisory lock per database serialises every write transaction on PostgreSQL (the key is arbitrary but
+# fixed: "vROS" in ASCII; advisory locks are scoped to the database, so databases on one server never contend).
+PG_WRITE_LOCK = 0x76524F53
+# PostgreSQL connections are a shared, bounded resource (max_connections, 100 by default): a process keeps a
+# few open and opens more only under concurrency; a connection never waits longer than this for the server.
+PG_POOL_SIZE, PG_MAX_OVERFLOW, PG_CONNECT_TIMEOUT_S = 5, 35, 5
 
 log = logging.getLogger("veriros.db")
 
@@ -68,16 +84,24 @@ class _WriteGate:
                 self.progress = self.clock()
 
 
-def make_engine(url: str, *, begin: str = "IMMEDIATE", lock_wait_s: float = 30.0) -> Engine:
-    """An engine whose SQLite connections use WAL, synchronous=FULL (a 2xx means durable) and busy_timeout.
+def is_postgresql(url: str) -> bool:
+    return url.startswith("postgresql")
 
-    `begin="IMMEDIATE"` (the write engine) takes SQLite's write lock when a transaction starts, so an append
-    reads the ledger head only while holding it and two writers never fork the chain; `"DEFERRED"` is for
-    read-only work, which in WAL mode never waits for writers. `lock_wait_s` bounds the wait for the write
-    lock (busy_timeout); on an IMMEDIATE engine a stalled lock turns new transactions away (`_WriteGate`).
+
+def make_engine(url: str, *, begin: str = "IMMEDIATE", lock_wait_s: float = 30.0) -> Engine:
+    """An engine whose transactions are durable on commit (a 2xx means durable) and whose lock waits are bounded.
+
+    `begin="IMMEDIATE"` (the write engine) takes the database's write lock when a transaction starts (SQLite:
+    BEGIN IMMEDIATE; PostgreSQL: the advisory lock `PG_WRITE_LOCK`), so an append reads the ledger head only
+    while holding it and two writers never fork the chain; `"DEFERRED"` is for read-only work, which never
+    waits for writers (SQLite WAL; PostgreSQL REPEATABLE READ: one snapshot per transaction, as SQLite gives).
+    `lock_wait_s` bounds the wait for the write lock (busy_timeout; lock_timeout); on an IMMEDIATE engine a
+    stalled lock turns new transactions away (`_WriteGate`).
     """
     if begin not in ("IMMEDIATE", "DEFERRED"):
         raise ValueError("begin must be IMMEDIATE or DEFERRED")
+    if is_postgresql(url):
+        return _postgresql_engine(url, begin, lock_wait_s)
     is_sqlite = url.startswith("sqlite")
     kwargs: dict[str, Any] = {}
     if is_sqlite:
@@ -105,16 +129,102 @@ def make_engine(url: str, *, begin: str = "IMMEDIATE", lock_wait_s: float = 30.0
         @event.listens_for(engine, "begin")
         def _begin(conn: Any) -> None:
             if begin == "IMMEDIATE":
-                gate.enter()
-                ok = False
-                try:
-                    conn.exec_driver_sql("BEGIN IMMEDIATE")
-                    ok = True
-                finally:
-                    gate.leave(ok)
+                _gated(gate, conn, "BEGIN IMMEDIATE")
                 return
             conn.exec_driver_sql(f"BEGIN {begin}")
     return engine
+
+
+def _gated(gate: _WriteGate, conn: Any, statement: str) -> None:
+    """Take the write lock with `statement`, counted by the gate (so a stalled lock refuses, not queues)."""
+    gate.enter()
+    ok = False
+    try:
+        conn.exec_driver_sql(statement)
+        ok = True
+    finally:
+        gate.leave(ok)
+
+
+def _postgresql_engine(url: str, begin: str, lock_wait_s: float) -> Engine:
+    """PostgreSQL: READ COMMITTED writers behind the advisory lock, REPEATABLE READ readers, bounded waits.
+
+    Under READ COMMITTED every statement sees what was committed before it started, so once the lock is held
+    the head an append reads is the real head. `lock_timeout` bounds the lock wait (then 503, as SQLite's
+    busy timeout does); `pool_pre_ping` drops connections a restarted server closed, so the pool recovers on
+    its own once the server is back.
+    """
+    lock_ms = max(1, int(lock_wait_s * 1000))
+    engine = create_engine(
+        url, pool_pre_ping=True, pool_size=PG_POOL_SIZE, max_overflow=PG_MAX_OVERFLOW,
+        pool_timeout=lock_wait_s,
+        isolation_level="READ COMMITTED" if begin == "IMMEDIATE" else "REPEATABLE READ",
+        connect_args={"connect_timeout": PG_CONNECT_TIMEOUT_S, "options": f"-c lock_timeout={lock_ms}",
+                      "application_name": "veriros"})
+    if begin == "IMMEDIATE":
+        gate = _WriteGate()
+
+        @event.listens_for(engine, "begin")
+        def _begin(conn: Any) -> None:
+            _gated(gate, conn, f"SELECT pg_advisory_xact_lock({PG_WRITE_LOCK})")
+    return engine
+
+
+# ---------------------------------------------------------------------------------------------------- SQL
+
+
+@functools.lru_cache(maxsize=4096)
+def _format_style(statement: str) -> str:
+    return statement.replace("%", "%%").replace("?", "%s")
+
+
+def sql(dialect: Dialect, statement: str) -> str:
+    """`statement`, written with `?` placeholders, in the dialect's driver paramstyle (for parameterised calls)."""
+    return statement if dialect.paramstyle == "qmark" else _format_style(statement)
+
+
+def run(conn: Connection, statement: str, params: Any = None) -> Any:
+    """Execute `?`-placeholder SQL straight on the driver; `params` a tuple, or a list of tuples (executemany).
+
+    Returns the CursorResult (typed Any: its row type differs between SQLAlchemy 2.0 and 2.1)."""
+    if not params:  # no parameters: the driver does no placeholder (or %) processing
+        return conn.exec_driver_sql(statement)
+    return conn.exec_driver_sql(sql(conn.dialect, statement), params)
+
+
+def run_named(conn: Connection, statement: str, params: Mapping[str, Any]) -> Any:
+    """`run` for SQL with `:name` placeholders (a name may occur several times): bound in SQL order."""
+    positional, values = _named_to_qmark(statement, tuple(sorted(params)))
+    return run(conn, positional, tuple(params[n] for n in values))
+
+
+def json_field(dialect: Dialect, column: str, *keys: str) -> str:
+    """SQL for the value at `keys` inside the JSON text of `column` (keys are identifiers, not user input)."""
+    if dialect.name == "postgresql":
+        return f"(({column})::jsonb #>> '{{{','.join(keys)}}}')"
+    return f"json_extract({column}, '$.{'.'.join(keys)}')"
+
+
+@functools.lru_cache(maxsize=1024)
+def _named_to_qmark(statement: str, names: tuple[str, ...]) -> tuple[str, tuple[str, ...]]:
+    out: list[str] = []
+    order: list[str] = []
+    i = 0
+    while True:
+        j = statement.find(":", i)
+        if j < 0:
+            out.append(statement[i:])
+            return "".join(out), tuple(order)
+        k = j + 1
+        while k < len(statement) and (statement[k].isalnum() or statement[k] == "_"):
+            k += 1
+        name = statement[j + 1:k]
+        if name in names:
+            out.append(statement[i:j] + "?")
+            order.append(name)
+        else:
+            out.append(statement[i:k])
+        i = k
 
 
 def alembic_config(url: str) -> Config:

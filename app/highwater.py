@@ -27,6 +27,7 @@ from sqlalchemy.engine import Connection, Engine
 
 from app.certs import jws
 from app.certs.keys import KeyStore
+from app.db import run
 from app.errors import StorageUnavailable, VerificationFailed
 
 log = logging.getLogger("veriros.highwater")
@@ -51,13 +52,13 @@ class Mark:
 
 def ledger_head(conn: Connection) -> Mark:
     """The database's last ledger entry."""
-    row = conn.exec_driver_sql("SELECT seq, hash FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
+    row = run(conn, "SELECT seq, hash FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
     return Mark(int(row[0]), str(row[1])) if row else Mark(0, "0" * 64)
 
 
 def hash_at(conn: Connection, seq: int) -> str | None:
     """The hash of ledger entry `seq`, or None when the ledger does not reach it."""
-    row = conn.exec_driver_sql("SELECT hash FROM ledger_entries WHERE seq = ?", (seq,)).fetchone()
+    row = run(conn, "SELECT hash FROM ledger_entries WHERE seq = ?", (seq,)).fetchone()
     return None if row is None else str(row[0])
 
 

@@ -24,6 +24,8 @@ from pathlib import Path
 
 from sqlalchemy.engine import Connection
 
+from app.db import run
+
 
 def _read(path: str) -> str | None:
     try:
@@ -96,7 +98,7 @@ def holder_is_dead(text: str | None) -> bool:
 
 def lease_row(conn: Connection) -> tuple[str | None, float, str | None]:
     """(holder, lease_until, heartbeat_at) of the single lease row."""
-    r = conn.exec_driver_sql("SELECT holder, lease_until, heartbeat_at FROM policy_worker WHERE id = 1").fetchone()
+    r = run(conn, "SELECT holder, lease_until, heartbeat_at FROM policy_worker WHERE id = 1").fetchone()
     assert r is not None, "migration 0002 seeds the lease row"
     return r[0], float(r[1]), r[2]
 
@@ -104,8 +106,8 @@ def lease_row(conn: Connection) -> tuple[str | None, float, str | None]:
 def take_over(conn: Connection, holder: str, previous: tuple[str | None, float, str | None], until: float,
               heartbeat: str) -> bool:
     """Replace `previous` (exactly as read) with `holder`; False if the row changed meanwhile."""
-    cur = conn.exec_driver_sql(
+    cur = run(conn,
         "UPDATE policy_worker SET holder = ?, lease_until = ?, heartbeat_at = ? "
-        "WHERE id = 1 AND holder IS ? AND lease_until = ? AND heartbeat_at IS ?",
+        "WHERE id = 1 AND holder IS NOT DISTINCT FROM ? AND lease_until = ? AND heartbeat_at IS NOT DISTINCT FROM ?",
         (holder, until, heartbeat, previous[0], previous[1], previous[2]))
-    return cur.rowcount == 1
+    return bool(cur.rowcount == 1)

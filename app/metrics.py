@@ -31,6 +31,8 @@ from prometheus_client.gc_collector import GCCollector
 from prometheus_client.registry import Collector
 from sqlalchemy.engine import Engine
 
+from app.db import run
+
 
 class Metrics:
     def __init__(self) -> None:
@@ -87,7 +89,7 @@ class LedgerCollector(Collector):
         self._changes: dict[tuple[str, str], int] = {}
 
     def _scan(self, conn: Any) -> None:
-        rows = conn.exec_driver_sql("SELECT seq, body FROM ledger_entries WHERE seq > ? AND kind IN "
+        rows = run(conn, "SELECT seq, body FROM ledger_entries WHERE seq > ? AND kind IN "
                                     "('status', 'revocation') ORDER BY seq", (self._scanned,)).fetchall()
         for seq, body in rows:
             try:
@@ -108,15 +110,15 @@ class LedgerCollector(Collector):
         lease = GaugeMetricFamily("veriros_worker_lease_held", "1 when some worker holds an unexpired lease")
         try:
             with self._lock, self.engine.connect() as conn:
-                head_seq = conn.exec_driver_sql("SELECT MAX(seq) FROM ledger_entries").scalar() or 0
+                head_seq = run(conn, "SELECT MAX(seq) FROM ledger_entries").scalar() or 0
                 if head_seq < self._scanned:  # a restored or replaced database: count again from the start
                     self._scanned, self._changes = 0, {}
                 self._scan(conn)
-                by_status = conn.exec_driver_sql("SELECT status, COUNT(*) FROM certificate_status GROUP BY status"
+                by_status = run(conn, "SELECT status, COUNT(*) FROM certificate_status GROUP BY status"
                                                  ).fetchall()
-                w = conn.exec_driver_sql("SELECT cursor, holder, lease_until FROM policy_worker WHERE id = 1").first()
+                w = run(conn, "SELECT cursor, holder, lease_until FROM policy_worker WHERE id = 1").first()
                 cursor = int(w[0]) if w else 0
-                oldest = conn.exec_driver_sql("SELECT recorded_at FROM ledger_entries WHERE seq = ?",
+                oldest = run(conn, "SELECT recorded_at FROM ledger_entries WHERE seq = ?",
                                               (cursor + 1,)).scalar() if head_seq > cursor else None
                 now = time.time()
                 for (st, reason), n in sorted(self._changes.items()):

@@ -16,6 +16,8 @@ from typing import Any
 
 from sqlalchemy.engine import Engine
 
+from app.db import run
+
 MIN_FREE_BYTES = 64 * 1024 * 1024  # below this a burst of evidence could fill the disk mid-commit
 
 
@@ -54,7 +56,7 @@ def database_writable(state: Any) -> Check:
                 raw.close()
         else:
             with engine.begin() as conn:
-                conn.exec_driver_sql("SELECT 1")
+                run(conn, "SELECT 1")
     except Exception as exc:  # noqa: BLE001 - any failure to take the lock is "not writable", with its reason
         return Check("database_writable", False, {"error": type(exc).__name__ + ": " + str(exc).splitlines()[0]})
     settings = state.settings
@@ -90,12 +92,12 @@ def worker_lease(state: Any, now: Callable[[], float] = time.time) -> Check:
     """Some worker holds the lease, and it is at most `ready_max_lag_entries` / `ready_max_lag_s` behind."""
     settings = state.settings
     with state.read_engine.connect() as conn:
-        row = conn.exec_driver_sql("SELECT cursor, holder, lease_until FROM policy_worker WHERE id = 1").first()
-        head = conn.exec_driver_sql("SELECT MAX(seq) FROM ledger_entries").scalar() or 0
+        row = run(conn, "SELECT cursor, holder, lease_until FROM policy_worker WHERE id = 1").first()
+        head = run(conn, "SELECT MAX(seq) FROM ledger_entries").scalar() or 0
         cursor, holder, lease_until = (int(row[0]), row[1], float(row[2])) if row else (0, None, 0.0)
         oldest = None
         if head > cursor:
-            oldest = conn.exec_driver_sql("SELECT recorded_at FROM ledger_entries WHERE seq = ?",
+            oldest = run(conn, "SELECT recorded_at FROM ledger_entries WHERE seq = ?",
                                           (cursor + 1,)).scalar()
     current = now()
     lag_entries = int(head) - cursor

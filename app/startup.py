@@ -14,7 +14,7 @@ from app import datadir, highwater
 from app.certs.keys import KeyStore
 from app.clock import STEADY
 from app.config import Settings
-from app.db import make_engine, upgrade
+from app.db import make_engine, run, upgrade
 from app.ledger.hashing import parse_recorded_at
 
 
@@ -29,7 +29,7 @@ class Prepared:
 def holds_certificates(engine: Engine) -> bool:
     """True when the database already issued certificates (a new signing key would orphan them)."""
     with engine.connect() as conn:
-        row = conn.exec_driver_sql("SELECT EXISTS (SELECT 1 FROM certificates)").fetchone()
+        row = run(conn, "SELECT EXISTS (SELECT 1 FROM certificates)").fetchone()
     return bool(row and row[0])
 
 
@@ -43,7 +43,7 @@ def prepare(settings: Settings, *, accept_rollback: bool = False) -> Prepared:
         keystore.ensure(create=not holds_certificates(engine))
         head = highwater.check(settings.data_dir, keystore, engine, accept_rollback=accept_rollback)
         with engine.connect() as conn:
-            row = conn.exec_driver_sql("SELECT recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
+            row = run(conn, "SELECT recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
         if row is not None:  # a clock stepped back across a restart does not take the CA back in time
             STEADY.floor(parse_recorded_at(row[0]))
     finally:

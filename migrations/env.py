@@ -47,6 +47,12 @@ def run_migrations_online() -> None:
         # One transaction for every pending migration: Alembic sees an external transaction and does not
         # commit between revisions (on SQLite it would otherwise treat DDL as non-transactional).
         with connection.begin():
+            if engine.dialect.name == "postgresql":
+                # PostgreSQL's DDL is transactional already; the writers' advisory lock makes two processes
+                # starting on a fresh database migrate one after the other (as BEGIN IMMEDIATE does on SQLite).
+                from app.db import PG_WRITE_LOCK
+
+                connection.exec_driver_sql(f"SELECT pg_advisory_xact_lock({PG_WRITE_LOCK})")
             context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True,
                               transactional_ddl=True)
             context.run_migrations()

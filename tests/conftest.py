@@ -1,7 +1,9 @@
-"""Shared fixtures: a real app on a real SQLite file (migrations applied as in production), tokens, cases.
+"""Shared fixtures: a real app on a real database (migrations applied as in production), tokens, cases.
 
 Each test gets its own database, copied from one migrated template (migrating per test cost more than most
-tests), and its own clock: time moves only when a test advances it.
+tests), and its own clock: time moves only when a test advances it. Tests of storage semantics (modules marked
+`both_databases`) run twice, on SQLite and on PostgreSQL (`tests/pg.py`: one template database per pytest
+process, `CREATE DATABASE ... TEMPLATE` per test); without a reachable server the PostgreSQL runs skip.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from app.clock import OffsetClock
 from app.config import Settings
 from app.db import upgrade
 from app.main import create_app
+from tests import pg
 from tests.support import CASES
 
 # Hypothesis: `ci`, the default (`make test`, .ci/run), is derandomized: the same examples every run, so a red
@@ -39,12 +42,27 @@ def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return db
 
 
+pytest_configure, pytest_generate_tests, pytest_terminal_summary = (
+    pg.pytest_configure, pg.pytest_generate_tests, pg.pytest_terminal_summary)
+
+
 @pytest.fixture
-def settings(tmp_path: Path, migrated_template: Path) -> Settings:
+def db_backend(request: pytest.FixtureRequest) -> str:
+    """"sqlite", or "postgresql" for the second run of a `both_databases` test (see tests/pg.py)."""
+    return str(getattr(request, "param", "sqlite"))
+
+
+@pytest.fixture
+def settings(tmp_path: Path, migrated_template: Path, db_backend: str,
+             request: pytest.FixtureRequest) -> Iterator[Settings]:
     data = tmp_path / "data"
     data.mkdir()
+    if db_backend == "postgresql":
+        with pg.test_database(request) as url:
+            yield Settings(data_dir=data, db_url=url)
+        return
     shutil.copyfile(migrated_template, data / "veriros.db")
-    return Settings(data_dir=data)
+    yield Settings(data_dir=data)
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ from typing import Any
 from sqlalchemy.engine import Connection, Engine
 
 from app import jsonio
+from app.db import run
 from app.errors import NotFound
 from app.ledger.models import utc
 from app.policy.rules import CertificatePolicy
@@ -88,7 +89,7 @@ def meta_from_row(cert_id: str, robot_id: str, pta_hash: str, config_sha256: str
 
 def cert_meta(conn: Connection, cert_id: str) -> CertMeta:
     """The certificate's facts read from its row (uncached), or NotFound."""
-    rows = conn.exec_driver_sql("SELECT id, robot_id, pta_hash, config_sha256, issued_at, expires_at, payload_json "
+    rows = run(conn, "SELECT id, robot_id, pta_hash, config_sha256, issued_at, expires_at, payload_json "
                                 "FROM certificates WHERE id = ?", (cert_id,)).fetchall()
     if not rows:
         raise NotFound(f"no certificate {cert_id}", field="id")

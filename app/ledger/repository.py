@@ -12,6 +12,7 @@ from typing import Any
 
 from sqlalchemy.engine import Connection
 
+from app.db import run
 from app.ledger.hashing import ChainVerifier, LedgerEntry, VerifyResult, seal
 from app.ledger.models import LedgerHead, Revocation, StoredStatus
 from app.transparency import store as tlog_store
@@ -22,7 +23,7 @@ APPEND_ONLY_TRIGGERS = ("ledger_entries_no_update", "ledger_entries_no_delete", 
 
 
 def _rows(conn: Connection, sql: str, params: Any = ()) -> list[Any]:
-    return list(conn.exec_driver_sql(sql, params).fetchall())
+    return list(run(conn, sql, params).fetchall())
 
 
 # ---------------------------------------------------------------------------------------------------- chain
@@ -51,7 +52,7 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         rows.append((e.seq, kind, cid, body_text, recorded_at, prev_hash, e.hash))
         entries.append(e)
         prev_seq, prev_hash = e.seq, e.hash
-    conn.exec_driver_sql("INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
+    run(conn, "INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
                          "VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
     tlog_store.append_entries(conn, entries)  # the Merkle tree follows the ledger in the same transaction
     return entries
@@ -113,7 +114,7 @@ def existing_evidence(conn: Connection, certificate_id: str, robot_seqs: Sequenc
 def insert_evidence_index(conn: Connection, rows: Sequence[tuple[str, int, int]]) -> None:
     """(certificate_id, robot_seq, ledger_seq) rows; the primary key refuses a second copy of a seq."""
     if rows:
-        conn.exec_driver_sql("INSERT INTO evidence_index (certificate_id, robot_seq, ledger_seq) VALUES (?, ?, ?)",
+        run(conn, "INSERT INTO evidence_index (certificate_id, robot_seq, ledger_seq) VALUES (?, ?, ?)",
                              list(rows))
 
 
@@ -138,7 +139,7 @@ def _stored(r: Any) -> StoredStatus:
 
 
 def insert_status(conn: Connection, s: StoredStatus, stale_at: str | None) -> None:
-    conn.exec_driver_sql(
+    run(conn,
         "INSERT INTO certificate_status (certificate_id, status, reason, property_id, since, since_seq, state, "
         "version, revoked_at, revoked_seq, stale_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         (s.certificate_id, s.status, s.reason, s.property_id, s.since, s.since_seq, s.state_json, s.version,
@@ -165,7 +166,7 @@ def update_statuses(conn: Connection, updates: Sequence[tuple[StoredStatus, int,
     """Write (new row, version it was read at, stale_at); False if any row changed meanwhile (nothing is lost:
     the caller rolls back and recomputes)."""
     for s, expected, stale_at in updates:
-        cur = conn.exec_driver_sql(
+        cur = run(conn,
             "UPDATE certificate_status SET status = ?, reason = ?, property_id = ?, since = ?, since_seq = ?, "
             "state = ?, version = ?, revoked_at = ?, revoked_seq = ?, stale_at = ? "
             "WHERE certificate_id = ? AND version = ?",
@@ -222,16 +223,16 @@ def worker_cursor(conn: Connection) -> tuple[int, str | None, float]:
 
 def try_lease(conn: Connection, holder: str, now: float, until: float, heartbeat: str) -> bool:
     """Take or renew the single worker lease; True if `holder` holds it afterwards."""
-    cur = conn.exec_driver_sql(
+    cur = run(conn,
         "UPDATE policy_worker SET holder = ?, lease_until = ?, heartbeat_at = ? "
         "WHERE id = 1 AND (holder IS NULL OR holder = ? OR lease_until < ?)", (holder, until, heartbeat, holder, now))
-    return cur.rowcount == 1
+    return bool(cur.rowcount == 1)
 
 
 def release_lease(conn: Connection, holder: str) -> None:
-    conn.exec_driver_sql("UPDATE policy_worker SET holder = NULL, lease_until = 0 WHERE id = 1 AND holder = ?",
+    run(conn, "UPDATE policy_worker SET holder = NULL, lease_until = 0 WHERE id = 1 AND holder = ?",
                          (holder,))
 
 
 def set_cursor(conn: Connection, cursor: int) -> None:
-    conn.exec_driver_sql("UPDATE policy_worker SET cursor = ? WHERE id = 1", (cursor,))
+    run(conn, "UPDATE policy_worker SET cursor = ? WHERE id = 1", (cursor,))

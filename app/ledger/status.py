@@ -10,6 +10,7 @@ from typing import Any
 from sqlalchemy.engine import Connection, Engine
 
 from app.clock import SYSTEM, Clock
+from app.db import sql
 from app.ledger import repository as repo
 from app.ledger.facts import cert_meta, parse_db_time
 from app.ledger.hashing import format_recorded_at
@@ -67,6 +68,7 @@ class StatusReader:
         self.clock = clock
         self._lock = threading.Lock()
         self._raw: Any = None
+        self._query = sql(read_engine.dialect, repo.STATUS_QUERY)
 
     def view(self, cert_id: str, now: datetime | None = None) -> StatusView:
         """The certificate's status view, or NotFound."""
@@ -74,12 +76,23 @@ class StatusReader:
         with self._lock:
             if self._raw is None:
                 self._raw = self.engine.raw_connection()
-            cur = self._raw.cursor()
+                if self.engine.dialect.name != "sqlite":
+                    # One statement per read, each its own transaction: a connection held for the process's
+                    # life must not sit idle inside a transaction (that would pin PostgreSQL's old row versions).
+                    # Detached: changed so, it must never go back to the pool.
+                    self._raw.detach()
+                    self._raw.driver_connection.autocommit = True
             try:
-                cur.execute(repo.STATUS_QUERY, (cert_id,))
-                rows = cur.fetchall()
-            finally:
-                cur.close()
+                cur = self._raw.cursor()
+                try:
+                    cur.execute(self._query, (cert_id,))
+                    rows = cur.fetchall()
+                finally:
+                    cur.close()
+            except Exception:
+                # A broken connection (the server restarted) is dropped; the next read opens a fresh one.
+                self._close()
+                raise
         if not rows:
             with self.engine.connect() as conn:
                 return read_status(conn, cert_id, now)  # NotFound, or the slow path's answer
@@ -91,6 +104,12 @@ class StatusReader:
     def stop(self) -> None:
         """Close the connection (it reopens on the next `view`)."""
         with self._lock:
-            if self._raw is not None:
-                self._raw.close()
-                self._raw = None
+            self._close()
+
+    def _close(self) -> None:
+        if self._raw is not None:
+            raw, self._raw = self._raw, None
+            try:
+                raw.close()
+            except Exception:  # noqa: BLE001 - closing a connection that already broke
+                pass

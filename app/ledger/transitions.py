@@ -14,6 +14,7 @@ from typing import Any
 
 from sqlalchemy.engine import Connection
 
+from app.db import run
 from app.errors import Conflict, NotFound
 from app.ledger import repository as repo
 from app.ledger.facts import cert_meta
@@ -91,7 +92,7 @@ def evidence_observation(entry: LedgerEntry, *, with_time: bool) -> Observation:
 
 def pending_evidence(conn: Connection, cert_id: str, after_seq: int) -> list[LedgerEntry]:
     """The certificate's evidence entries after `after_seq` (the worker's backlog for it), in ledger order."""
-    rows = conn.exec_driver_sql(
+    rows = run(conn,
         "SELECT seq, kind, certificate_id, body, recorded_at, hash FROM ledger_entries "
         "WHERE seq > ? AND kind = 'evidence' AND certificate_id = ? ORDER BY seq", (after_seq, cert_id)).fetchall()
     return [LedgerEntry(r[0], r[1], r[2], r[3], r[4], r[5]) for r in rows]

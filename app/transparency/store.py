@@ -8,7 +8,7 @@ Storage is C2SP tlog-tiles (height 8): level-0 tiles hold leaf hashes, a level-L
 level-(L-1) tiles. Appending touches only the rightmost tile of each level (read, extend, write back), so the
 cost per entry is one leaf hash plus, every 256 entries, one tile root; nothing is ever recomputed from scratch.
 Node hashes between tile levels are rebuilt from one tile (at most 255 hashes), which keeps proofs to a few
-tile reads at any size. Plain SQL with the driver's own paramstyle (no SQLite-only syntax), so PostgreSQL can share it.
+tile reads at any size. Plain SQL through `app.db.run` (no SQLite-only syntax), so PostgreSQL shares it.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import Any
 from sqlalchemy import event
 from sqlalchemy.engine import Connection
 
+from app.db import run
 from app.ledger.hashing import LedgerEntry, entry_bytes
 from app.transparency import merkle
 from app.transparency.merkle import ProofError
@@ -45,26 +46,13 @@ _STATUS_SET = ("INSERT INTO tlog_certificate_entries (certificate_id, admission_
 STATUS_KINDS = ("status", "revocation")
 
 
-def _sql(conn: Connection, sql: str) -> str:
-    """`sql` (written with ? placeholders) in the driver's own paramstyle.
-
-    Statements go straight to the driver (SQLAlchemy's text() costs ~0.2 ms each here, a proof makes four);
-    psycopg and other format-style drivers get %s.
-    """
-    return sql if conn.dialect.paramstyle == "qmark" else sql.replace("?", "%s")
-
-
-def _run(conn: Connection, sql: str, params: Any = ()) -> Any:
-    return conn.exec_driver_sql(_sql(conn, sql), params)
-
-
 class TreeError(RuntimeError):
     """The stored tree and the ledger disagree (the tree is ahead of the ledger): an invariant broke."""
 
 
 def tree_size(conn: Connection) -> int:
     """Number of leaves in the stored tree (read off the rightmost level-0 tile: no counter row to rewrite)."""
-    row = _run(conn, _SIZE).fetchone()
+    row = run(conn, _SIZE).fetchone()
     return 0 if row is None else int(row[0]) * TILE_WIDTH + int(row[1]) // HASH_SIZE
 
 
@@ -99,14 +87,14 @@ def note_certificate_entries(conn: Connection, entries: Sequence[tuple[int, str,
     admitted = [(cid, seq, seq) for seq, kind, cid in entries if kind == "admission" and cid is not None]
     changed = [(cid, seq) for seq, kind, cid in entries if kind in STATUS_KINDS and cid is not None]
     if admitted:
-        _run(conn, _ADMITTED, admitted)
+        run(conn, _ADMITTED, admitted)
     if changed:
-        _run(conn, _STATUS_SET, changed)
+        run(conn, _STATUS_SET, changed)
 
 
 def certificate_entries(conn: Connection, certificate_id: str) -> tuple[int | None, int] | None:
     """(admission seq, seq of the entry behind the current status) of a certificate, or None if unknown."""
-    row = _run(conn, "SELECT admission_seq, status_seq FROM tlog_certificate_entries WHERE certificate_id = ?",
+    row = run(conn, "SELECT admission_seq, status_seq FROM tlog_certificate_entries WHERE certificate_id = ?",
                (certificate_id,)).fetchone()
     return None if row is None else (None if row[0] is None else int(row[0]), int(row[1]))
 
@@ -115,10 +103,10 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
     """Append ledger entries the tree does not cover yet (up to leaf count `upto`, default the whole ledger)."""
     size = tree_size(conn)
     if upto is None:
-        upto = int(_run(conn, _LEDGER_HEAD).scalar() or 0)
+        upto = int(run(conn, _LEDGER_HEAD).scalar() or 0)
     while size < upto:
         stop = min(upto, size + _CATCH_UP_CHUNK)
-        rows = _run(conn, _LEDGER_RANGE, (size, stop)).fetchall()
+        rows = run(conn, _LEDGER_RANGE, (size, stop)).fetchall()
         if len(rows) != stop - size or (rows and rows[0][0] != size + 1):
             raise TreeError(f"ledger entries {size + 1}..{stop} are not all present")
         append_leaf_hashes(conn, size, [merkle.leaf_hash(leaf_data(*r)) for r in rows])
@@ -139,7 +127,7 @@ def _load_edge(conn: Connection, size: int) -> Edge:
         idx, width = divmod(hashes_at_level, TILE_WIDTH)
         data = b""
         if width:
-            row = _run(conn, _TILE, (level, idx)).fetchone()
+            row = run(conn, _TILE, (level, idx)).fetchone()
             data = bytes(row[0]) if row is not None else b""
             if len(data) < width * HASH_SIZE:
                 raise TreeError(f"tile {level}/{idx} holds {len(data) // HASH_SIZE} hashes, expected {width}")
@@ -175,7 +163,7 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, 
             dirty[(level, idx)] = data
         tiles[level] = (idx, data)
         level += 1
-    _run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
+    run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
     _EDGES.stage(conn, new_size, tiles)
     return new_size
@@ -312,7 +300,7 @@ class TileSource:
         if levels is not None:
             got = levels[0]
         else:
-            row = _run(self.conn, _TILE, (level, idx)).fetchone()
+            row = run(self.conn, _TILE, (level, idx)).fetchone()
             got = bytes(row[0]) if row is not None else b""
         self._tiles[key] = got
         return got
@@ -382,7 +370,7 @@ def read_tile(conn: Connection, ref: TileRef, published_size: int) -> bytes | No
 
 def iter_leaf_data(conn: Connection, first_index: int, count: int) -> Iterator[bytes]:
     """Leaf data of leaves first_index .. first_index + count - 1, read from the ledger."""
-    for r in _run(conn, _LEDGER_RANGE, (first_index, first_index + count)):
+    for r in run(conn, _LEDGER_RANGE, (first_index, first_index + count)):
         yield leaf_data(*r)
 
 
@@ -398,5 +386,5 @@ def read_bundle(conn: Connection, ref: TileRef, published_size: int) -> bytes | 
 
 def stored_tiles(conn: Connection) -> list[tuple[int, int, int]]:
     """(level, index, width) of every stored tile (tests and diagnostics)."""
-    rows: Sequence[Any] = _run(conn, "SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx").fetchall()
+    rows: Sequence[Any] = run(conn, "SELECT level, idx, length(hashes) FROM tlog_tiles ORDER BY level, idx").fetchall()
     return [(int(r[0]), int(r[1]), int(r[2]) // HASH_SIZE) for r in rows]

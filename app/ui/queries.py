@@ -25,6 +25,7 @@ from app.certificates import repository as certificates
 from app.certificates.payload import rejection_json
 from app.certificates.schemas import AdmissionRequest
 from app.certificates.service import AdmissionOutcome, Lifecycle, evaluate
+from app.db import json_field, run, run_named
 from app.errors import InvalidInput, NotFound
 from app.gate import repair
 from app.gate.model import Job, JobSet
@@ -108,36 +109,20 @@ def certificate_page(conn: Connection, *, robot_id: str | None, mission_id: str 
         params["status"] = status
     cond = " AND ".join(where)
     base = f"FROM certificates c LEFT JOIN certificate_status s ON s.certificate_id = c.id WHERE {cond}"
-    total = int(conn.exec_driver_sql(f"SELECT COUNT(*) {base}", _positional(base, params)).scalar_one())
+    total = int(run_named(conn, f"SELECT COUNT(*) {base}", params).scalar_one())
     sql = (f"SELECT c.id, c.robot_id, c.mission_id, COALESCE(s.status, 'valid'), s.reason, s.property_id, s.since, "
-           f"c.issued_at, c.expires_at, json_extract(c.payload_json, '$.properties.schedulability.min_slack'), "
+           f"c.issued_at, c.expires_at, "
+           f"{json_field(conn.dialect, 'c.payload_json', 'properties', 'schedulability', 'min_slack')}, "
            f"c.cert_quality {base} ORDER BY c.issued_at DESC, c.id DESC LIMIT :limit OFFSET :offset")
     params2 = {**params, "limit": per_page, "offset": (page - 1) * per_page}
     rows = []
-    for r in conn.exec_driver_sql(sql, _positional(sql, params2)).fetchall():
+    for r in run_named(conn, sql, params2).fetchall():
         exp = _parse_db(r[8])
         st, reason, pid = rules.effective_status(r[3], r[4], r[5], exp, now)
         since = format_recorded_at(exp) if st == rules.EXPIRED else r[6]
         rows.append(CertRow(r[0], r[1], r[2], st, reason, pid, since, _parse_db(r[7]).strftime("%Y-%m-%d %H:%M:%S"),
                             None if r[9] is None else str(r[9]), r[10]))
     return CertPage(rows, total, page, per_page)
-
-
-def _positional(sql: str, params: Mapping[str, Any]) -> tuple[Any, ...]:
-    """exec_driver_sql takes the driver's paramstyle; name the parameters here and pass them in SQL order."""
-    out: list[Any] = []
-    i = 0
-    while True:
-        i = sql.find(":", i)
-        if i < 0:
-            return tuple(out)
-        j = i + 1
-        while j < len(sql) and (sql[j].isalnum() or sql[j] == "_"):
-            j += 1
-        name = sql[i + 1:j]
-        if name in params:
-            out.append(params[name])
-        i = j
 
 
 def _parse_db(v: Any) -> datetime:
@@ -155,7 +140,7 @@ def statuses(conn: Connection, cert_ids: Sequence[str], now: datetime | None = N
     if not ids:
         return out
     marks = ",".join("?" * len(ids))
-    for r in conn.exec_driver_sql(
+    for r in run(conn,
             "SELECT c.id, COALESCE(s.status, 'valid'), s.reason, s.property_id, s.since, c.expires_at "
             f"FROM certificates c LEFT JOIN certificate_status s ON s.certificate_id = c.id WHERE c.id IN ({marks})",
             tuple(ids)).fetchall():
@@ -282,7 +267,7 @@ HISTORY_QUERY = ("SELECT seq, kind, body, recorded_at, hash FROM ledger_entries 
 def history(conn: Connection, cert_id: str) -> list[HistoryEntry]:
     """The certificate's admission, status and revocation entries in ledger order."""
     out = []
-    for seq, kind, body, recorded_at, h in conn.exec_driver_sql(HISTORY_QUERY, (cert_id,)).fetchall():
+    for seq, kind, body, recorded_at, h in run(conn, HISTORY_QUERY, (cert_id,)).fetchall():
         b = json.loads(body)
         out.append(HistoryEntry(int(seq), kind, recorded_at, h, b.get("status", "valid" if kind == "admission"
                                                                        else None),
@@ -376,7 +361,7 @@ class EntryView:
 
 def ledger_entry(conn: Connection, seq: int) -> EntryView:
     """One ledger entry with its hashes (the certificate page links its history here)."""
-    rows = conn.exec_driver_sql("SELECT seq, kind, certificate_id, body, recorded_at, hash, prev_hash "
+    rows = run(conn, "SELECT seq, kind, certificate_id, body, recorded_at, hash, prev_hash "
                                 "FROM ledger_entries WHERE seq = ?", (seq,)).fetchall()
     if not rows:
         raise NotFound(f"no ledger entry {seq}", field="seq")

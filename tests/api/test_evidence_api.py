@@ -11,6 +11,8 @@ from fastapi.testclient import TestClient
 
 from app import jsonio
 
+pytestmark = pytest.mark.both_databases
+
 D = Decimal
 
 

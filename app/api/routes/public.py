@@ -12,6 +12,7 @@ from app.api.errors import error_response
 from app.api.responses import JSONResponse
 from app.api.schemas import HealthResponse, JwksResponse
 from app.certs.keys import JWKS_MAX_AGE_S
+from app.db import run
 
 router = APIRouter(tags=["public"])
 
@@ -27,7 +28,7 @@ async def healthz(request: Request, keystore: KeyStoreDep) -> Response:
     # On the event loop, not the thread pool: a writer stuck elsewhere may tie up every worker thread for a
     # few seconds, and liveness must still answer. A WAL read never waits for the write lock.
     with request.app.state.read_engine.connect() as conn:
-        conn.exec_driver_sql("SELECT 1")
+        run(conn, "SELECT 1")
     problem = keystore.problem()  # a key changed or vanished under the running CA: not healthy
     if problem is not None:
         return error_response(503, "key_store_error", f"signing key store alarm: {problem}",

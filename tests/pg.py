@@ -1,0 +1,140 @@
+"""PostgreSQL for the test suite: one migrated template database per pytest process, one copy per test.
+
+Several pytest runs share the server (127.0.0.1:5432 by default, `VERIROS_TEST_PG_URL` to change it), so every
+database this process creates is named `vt_<pid>_<n>` (the template `vt_<pid>_tpl`); databases of processes
+that no longer exist are dropped at the next start. Copies are dropped after their test by a background thread
+(a DROP DATABASE waits for a checkpoint, ~0.7 s, which a test need not wait for); the run waits for the drops
+at its end. When the server cannot be reached, the PostgreSQL runs skip and the summary says so in one line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import queue
+import re
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from sqlalchemy.engine import make_url
+
+from app.db import upgrade
+
+SERVER_URL = os.environ.get("VERIROS_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+MARK = "both_databases"
+BACKENDS = ("sqlite", "postgresql")
+
+_names = itertools.count(1)
+_state: dict[str, Any] = {"reachable": None, "error": "", "template": None, "skipped": 0}
+_lock = threading.Lock()
+_drops: queue.Queue[str | None] = queue.Queue()
+_dropper: threading.Thread | None = None
+
+
+def url_for(database: str) -> str:
+    """The server URL with another database name."""
+    return make_url(SERVER_URL).set(database=database).render_as_string(hide_password=False)
+
+
+def _admin() -> Any:
+    """An autocommit psycopg connection to the server's maintenance database (CREATE/DROP DATABASE)."""
+    import psycopg
+
+    u = make_url(SERVER_URL)
+    return psycopg.connect(host=u.host or "127.0.0.1", port=u.port or 5432, user=u.username or "postgres",
+                           password=u.password, dbname=u.database or "postgres", autocommit=True,
+                           connect_timeout=3)
+
+
+def reachable() -> bool:
+    """Whether the server answers (checked once per process)."""
+    with _lock:
+        if _state["reachable"] is None:
+            try:
+                with _admin():
+                    pass
+                _state["reachable"] = True
+            except Exception as exc:  # noqa: BLE001 - any failure means "no PostgreSQL here"
+                _state["reachable"], _state["error"] = False, str(exc).strip().splitlines()[0] if str(exc) else ""
+        return bool(_state["reachable"])
+
+
+def _drop_stale(conn: Any) -> None:
+    """Drop test databases left by pytest processes that were killed before their clean-up."""
+    for (name,) in conn.execute("SELECT datname FROM pg_database WHERE datname ~ '^vt_[0-9]+_'").fetchall():
+        pid = int(re.match(r"vt_(\d+)_", name).group(1))  # type: ignore[union-attr]
+        if pid != os.getpid() and not os.path.exists(f"/proc/{pid}"):
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _template() -> str:
+    with _lock:
+        if _state["template"] is None:
+            name = f"vt_{os.getpid()}_tpl"
+            with _admin() as conn:
+                _drop_stale(conn)
+                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+                conn.execute(f'CREATE DATABASE "{name}"')
+            upgrade(url_for(name))  # NullPool: no connection stays open, so the template can be copied
+            _state["template"] = name
+        return str(_state["template"])
+
+
+def _drop_loop() -> None:
+    with _admin() as conn:
+        while (name := _drops.get()) is not None:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@contextlib.contextmanager
+def test_database(request: pytest.FixtureRequest) -> Iterator[str]:
+    """A fresh copy of the migrated template for one test (its URL); skips the test without a server."""
+    global _dropper
+    if not reachable():
+        _state["skipped"] += 1
+        pytest.skip(f"PostgreSQL at {make_url(SERVER_URL).host}:{make_url(SERVER_URL).port or 5432} is unreachable")
+    tpl = _template()
+    name = f"vt_{os.getpid()}_{next(_names)}"
+    with _admin() as conn:
+        conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{tpl}"')
+    try:
+        yield url_for(name)
+    finally:
+        with _lock:
+            if _dropper is None:
+                _dropper = threading.Thread(target=_drop_loop, name="pg-test-drops", daemon=True)
+                _dropper.start()
+        _drops.put(name)
+
+
+def finish() -> None:
+    """Drop what is still queued, and the template (end of the run)."""
+    if _dropper is not None:
+        _drops.put(None)
+        _dropper.join(timeout=120)
+    if _state["template"] is not None:
+        with contextlib.suppress(Exception), _admin() as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{_state["template"]}" WITH (FORCE)')
+
+
+# ------------------------------------------------------------------------------------------------ pytest hooks
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", f"{MARK}: runs on SQLite and on PostgreSQL (param db_backend)")
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    if "db_backend" in metafunc.fixturenames and metafunc.definition.get_closest_marker(MARK) is not None:
+        metafunc.parametrize("db_backend", BACKENDS, indirect=True)
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    finish()
+    if _state["skipped"]:
+        terminalreporter.write_line(
+            f"PostgreSQL unreachable ({_state['error'] or SERVER_URL}): {_state['skipped']} PostgreSQL test runs "
+            "skipped", yellow=True)
