@@ -35,7 +35,7 @@ __all__ = ["DEFAULT_SERVER", "build_parser", "main"]
 def _settings(args: argparse.Namespace) -> Any:
     from app.config import load_settings
 
-    return load_settings(data_dir=Path(args.data_dir)) if getattr(args, "data_dir", None) else load_settings()
+    return load_settings(**migrate_cli.settings_overrides(args))
 
 
 def _data_dir_arg(p: argparse.ArgumentParser) -> None:
@@ -308,11 +308,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("worker", help="run the policy worker alone (one is active per database)")  # issue 3
     _data_dir_arg(p)
+    migrate_cli.db_url_arg(p)
     p.set_defaults(func=cmd_worker)
     led = sub.add_parser("ledger", help="the evidence ledger").add_subparsers(dest="ledger_cmd", required=True,
                                                                             metavar="ACTION")
     p = led.add_parser("verify", help="recompute the hash chain (local --data-dir, or --server URL); exit 4 if broken")
     _data_dir_arg(p)
+    migrate_cli.db_url_arg(p)
     client_args(p, data_dir=False)
     p.set_defaults(func=cmd_ledger_verify)
     client.register_ledger(led)  # remote ledger head / entries

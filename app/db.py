@@ -159,7 +159,7 @@ def _postgresql_engine(url: str, begin: str, lock_wait_s: float) -> Engine:
         url, pool_pre_ping=True, pool_size=PG_POOL_SIZE, max_overflow=PG_MAX_OVERFLOW,
         pool_timeout=lock_wait_s,
         isolation_level="READ COMMITTED" if begin == "IMMEDIATE" else "REPEATABLE READ",
-        connect_args={"connect_timeout": PG_CONNECT_TIMEOUT_S, "options": f"-c lock_timeout={lock_ms}",
+        connect_args={"connect_timeout": PG_CONNECT_TIMEOUT_S, "options": f"-c lock_timeout={lock_ms} -c timezone=UTC",
                       "application_name": "veriros"})
     if begin == "IMMEDIATE":
         gate = _WriteGate()

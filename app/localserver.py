@@ -64,7 +64,7 @@ class LocalServer:
         from app.config import Settings
         from app.db import make_engine
 
-        engine = make_engine(Settings(data_dir=self.data_dir).database_url)
+        engine = make_engine(Settings(data_dir=self.data_dir, db_url=self.env.get("VERIROS_DB_URL")).database_url)
         try:
             with Session(engine) as s:
                 token, _ = create_token(s, role, robot_id)

@@ -18,7 +18,7 @@ def cmd_migrate(args: argparse.Namespace) -> int:
     from app.config import load_settings
     from app.db import current_revision, head_revision, upgrade
 
-    settings = load_settings(data_dir=Path(args.data_dir)) if args.data_dir else load_settings()
+    settings = load_settings(**settings_overrides(args))
     if settings.db_url is None and not (settings.data_dir / "veriros.db").exists():
         # SPEC §14: only init and serve create a CA; a mistyped --data-dir must not become one here.
         print(f"veriros: no database in {settings.data_dir.resolve()}: is --data-dir (or $VERIROS_DATA_DIR) the "
@@ -34,8 +34,26 @@ def cmd_migrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def db_url_arg(p: argparse.ArgumentParser) -> None:
+    """`--db-url`: the database to use instead of the data directory's SQLite file ($VERIROS_DB_URL)."""
+    p.add_argument("--db-url", default=None, metavar="URL",
+                   help="SQLAlchemy database URL, e.g. postgresql+psycopg://user@host/db (default: $VERIROS_DB_URL, "
+                        "else <data-dir>/veriros.db)")
+
+
+def settings_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings a command's --data-dir and --db-url name (the environment supplies the rest)."""
+    out: dict[str, Any] = {}
+    if getattr(args, "data_dir", None):
+        out["data_dir"] = Path(args.data_dir)
+    if getattr(args, "db_url", None):
+        out["db_url"] = args.db_url
+    return out
+
+
 def register(sub: Any) -> None:
     """Add `migrate` to the `veriros` subcommands."""
     p = sub.add_parser("migrate", help="apply schema migrations to the data directory's database (serve does too)")
     p.add_argument("--data-dir", default=os.environ.get("VERIROS_DATA_DIR"), help="data directory (default: $VERIROS_DATA_DIR, else ./veriros-data)")
+    db_url_arg(p)
     p.set_defaults(func=cmd_migrate)

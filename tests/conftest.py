@@ -53,12 +53,11 @@ def db_backend(request: pytest.FixtureRequest) -> str:
 
 
 @pytest.fixture
-def settings(tmp_path: Path, migrated_template: Path, db_backend: str,
-             request: pytest.FixtureRequest) -> Iterator[Settings]:
+def settings(tmp_path: Path, migrated_template: Path, db_backend: str) -> Iterator[Settings]:
     data = tmp_path / "data"
     data.mkdir()
     if db_backend == "postgresql":
-        with pg.test_database(request) as url:
+        with pg.test_database() as url:
             yield Settings(data_dir=data, db_url=url)
         return
     shutil.copyfile(migrated_template, data / "veriros.db")

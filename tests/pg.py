@@ -2,9 +2,12 @@
 
 Several pytest runs share the server (127.0.0.1:5432 by default, `VERIROS_TEST_PG_URL` to change it), so every
 database this process creates is named `vt_<pid>_<n>` (the template `vt_<pid>_tpl`); databases of processes
-that no longer exist are dropped at the next start. Copies are dropped after their test by a background thread
-(a DROP DATABASE waits for a checkpoint, ~0.7 s, which a test need not wait for); the run waits for the drops
-at its end. When the server cannot be reached, the PostgreSQL runs skip and the summary says so in one line.
+that no longer exist are dropped at the next start. A background thread keeps the next copy ready and drops
+used ones (a DROP DATABASE waits for a checkpoint, ~0.7 s, and a copy takes ~0.3 s; no test waits for either);
+the run waits for the drops at its end. Test databases commit without waiting for the WAL flush
+(`synchronous_commit=off`): that only matters if the server itself crashes, which no test does, and the
+suite runs on a server other runs share. When the server cannot be reached, the PostgreSQL runs skip and the
+summary says so in one line.
 """
 
 from __future__ import annotations
@@ -28,10 +31,8 @@ MARK = "both_databases"
 BACKENDS = ("sqlite", "postgresql")
 
 _names = itertools.count(1)
-_state: dict[str, Any] = {"reachable": None, "error": "", "template": None, "skipped": 0}
-_lock = threading.Lock()
-_drops: queue.Queue[str | None] = queue.Queue()
-_dropper: threading.Thread | None = None
+_state: dict[str, Any] = {"reachable": None, "error": "", "template": None, "databases": None, "skipped": 0}
+_lock = threading.RLock()
 
 
 def url_for(database: str) -> str:
@@ -83,41 +84,82 @@ def _template() -> str:
         return str(_state["template"])
 
 
-def _drop_loop() -> None:
-    with _admin() as conn:
-        while (name := _drops.get()) is not None:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+SPARES = 2
+
+
+class _Databases:
+    """Makes copies of the template ahead of the tests that take them, and drops used ones, on one thread."""
+
+    def __init__(self, template: str) -> None:
+        self.template = template
+        self.ready: queue.Queue[str] = queue.Queue()
+        self.work: queue.Queue[str | None] = queue.Queue()  # "" = make a spare, a name = drop it, None = stop
+        self.thread = threading.Thread(target=self._loop, name="pg-test-databases", daemon=True)
+        self.thread.start()
+        for _ in range(SPARES):
+            self.work.put("")
+
+    def _loop(self) -> None:
+        with _admin() as conn:
+            while (item := self.work.get()) is not None:
+                if item:
+                    conn.execute(f'DROP DATABASE IF EXISTS "{item}" WITH (FORCE)')
+                    continue
+                name = f"vt_{os.getpid()}_{next(_names)}"
+                try:
+                    conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{self.template}"')
+                    conn.execute(f'ALTER DATABASE "{name}" SET synchronous_commit = off')
+                except Exception:  # noqa: BLE001 - the test that takes it makes its own and reports the error
+                    name = ""
+                self.ready.put(name)
+
+    def take(self) -> str:
+        self.work.put("")  # the spare for the test after this one
+        name = self.ready.get(timeout=120)
+        if not name:
+            name = f"vt_{os.getpid()}_{next(_names)}"
+            with _admin() as conn:
+                conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{self.template}"')
+        return name
+
+    def give_back(self, name: str) -> None:
+        self.work.put(name)
+
+    def finish(self) -> None:
+        """Drop the spares and everything queued, then stop."""
+        self.work.put(None)
+        self.thread.join(timeout=120)
+        spares = []
+        while not self.ready.empty():
+            spares.append(self.ready.get())
+        with contextlib.suppress(Exception), _admin() as conn:
+            for name in [n for n in spares if n] + [self.template]:
+                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 @contextlib.contextmanager
-def test_database(request: pytest.FixtureRequest) -> Iterator[str]:
+def test_database() -> Iterator[str]:
     """A fresh copy of the migrated template for one test (its URL); skips the test without a server."""
-    global _dropper
     if not reachable():
         _state["skipped"] += 1
-        pytest.skip(f"PostgreSQL at {make_url(SERVER_URL).host}:{make_url(SERVER_URL).port or 5432} is unreachable")
-    tpl = _template()
-    name = f"vt_{os.getpid()}_{next(_names)}"
-    with _admin() as conn:
-        conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{tpl}"')
+        u = make_url(SERVER_URL)
+        pytest.skip(f"PostgreSQL at {u.host}:{u.port or 5432} is unreachable")
+    with _lock:
+        if _state["databases"] is None:
+            _state["databases"] = _Databases(_template())
+        dbs: _Databases = _state["databases"]
+    name = dbs.take()
     try:
         yield url_for(name)
     finally:
-        with _lock:
-            if _dropper is None:
-                _dropper = threading.Thread(target=_drop_loop, name="pg-test-drops", daemon=True)
-                _dropper.start()
-        _drops.put(name)
+        dbs.give_back(name)
 
 
 def finish() -> None:
-    """Drop what is still queued, and the template (end of the run)."""
-    if _dropper is not None:
-        _drops.put(None)
-        _dropper.join(timeout=120)
-    if _state["template"] is not None:
-        with contextlib.suppress(Exception), _admin() as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{_state["template"]}" WITH (FORCE)')
+    """Drop every database this run made (end of the run)."""
+    if _state["databases"] is not None:
+        _state["databases"].finish()
+        _state["databases"] = None
 
 
 # ------------------------------------------------------------------------------------------------ pytest hooks

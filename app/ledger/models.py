@@ -9,13 +9,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime, timezone
 
-from sqlalchemy import REAL, Index, Text, text
+from sqlalchemy import REAL, BigInteger, Double, Index, Integer, Text, text
+from sqlalchemy.types import TypeEngine
 from sqlmodel import Field, SQLModel
 
 # Migration 0002 writes these tables in raw SQL, so the declarations below say exactly what SQLite reports:
 # TEXT columns (not VARCHAR), REAL for the lease, and primary keys declared without NOT NULL (an INTEGER
 # PRIMARY KEY is the rowid and is never NULL, but SQLite reports both kinds as nullable).
+# On PostgreSQL the migration creates BIGINT and DOUBLE PRECISION where SQLite has INTEGER (64-bit there) and REAL.
 _PK_AS_CREATED = {"nullable": True}
+BIG: TypeEngine[int] = BigInteger().with_variant(Integer(), "sqlite")
+DOUBLE: TypeEngine[float] = Double[float]().with_variant(REAL(), "sqlite")
 
 
 class LedgerRow(SQLModel, table=True):
@@ -27,7 +31,7 @@ class LedgerRow(SQLModel, table=True):
               sqlite_where=text("kind != 'evidence'")),
     )
 
-    seq: int = Field(primary_key=True, sa_column_kwargs=_PK_AS_CREATED)
+    seq: int = Field(primary_key=True, sa_type=BIG, sa_column_kwargs=_PK_AS_CREATED)
     kind: str = Field(sa_type=Text)         # admission | evidence | status | revocation
     certificate_id: str | None = Field(default=None, sa_type=Text)
     body: str = Field(sa_type=Text)
@@ -42,8 +46,8 @@ class EvidenceIndexRow(SQLModel, table=True):
     __tablename__ = "evidence_index"
 
     certificate_id: str = Field(primary_key=True, sa_type=Text)
-    robot_seq: int = Field(primary_key=True)
-    ledger_seq: int
+    robot_seq: int = Field(primary_key=True, sa_type=BIG)
+    ledger_seq: int = Field(sa_type=BIG)
 
 
 class CertificateStatusRow(SQLModel, table=True):
@@ -61,12 +65,12 @@ class CertificateStatusRow(SQLModel, table=True):
     reason: str | None = Field(default=None, sa_type=Text)
     property_id: str | None = Field(default=None, sa_type=Text)
     since: str = Field(sa_type=Text)        # RFC 3339: recorded_at of the entry that set the status
-    since_seq: int
+    since_seq: int = Field(sa_type=BIG)
     revoked_at: str | None = Field(default=None, sa_type=Text)
-    revoked_seq: int | None = None
+    revoked_seq: int | None = Field(default=None, sa_type=BIG)
     stale_at: str | None = Field(default=None, sa_type=Text)  # when the stale timer fires (stale_after_s)
     state: str = Field(sa_type=Text)
-    version: int = 0                        # bumped on every write; the worker's optimistic check
+    version: int = Field(default=0, sa_type=BIG)  # bumped on every write; the worker's optimistic check
 
 
 class PolicyWorkerRow(SQLModel, table=True):
@@ -75,9 +79,9 @@ class PolicyWorkerRow(SQLModel, table=True):
     __tablename__ = "policy_worker"
 
     id: int = Field(primary_key=True, sa_column_kwargs=_PK_AS_CREATED)
-    cursor: int
+    cursor: int = Field(sa_type=BIG)
     holder: str | None = Field(default=None, sa_type=Text)
-    lease_until: float = Field(default=0, sa_type=REAL)
+    lease_until: float = Field(default=0, sa_type=DOUBLE)
     heartbeat_at: str | None = Field(default=None, sa_type=Text)
 
 

@@ -11,6 +11,7 @@ from sqlalchemy.engine import Connection, Engine
 
 from app.clock import SYSTEM, Clock
 from app.db import sql
+from app.errors import StorageUnavailable
 from app.ledger import repository as repo
 from app.ledger.facts import cert_meta, parse_db_time
 from app.ledger.hashing import format_recorded_at
@@ -80,8 +81,10 @@ class StatusReader:
                     # One statement per read, each its own transaction: a connection held for the process's
                     # life must not sit idle inside a transaction (that would pin PostgreSQL's old row versions).
                     # Detached: changed so, it must never go back to the pool.
+                    dbapi_conn = self._raw.dbapi_connection
                     self._raw.detach()
-                    self._raw.driver_connection.autocommit = True
+                    dbapi_conn.rollback()  # the pool's pre-ping may have begun a transaction
+                    dbapi_conn.autocommit = True
             try:
                 cur = self._raw.cursor()
                 try:
@@ -89,9 +92,13 @@ class StatusReader:
                     rows = cur.fetchall()
                 finally:
                     cur.close()
-            except Exception:
-                # A broken connection (the server restarted) is dropped; the next read opens a fresh one.
+            except Exception as exc:
+                # A broken connection (the server restarted) is dropped; the next read opens a fresh one. The
+                # driver's own errors reach here unwrapped: a database error is storage trouble (503), not a bug.
                 self._close()
+                dbapi = self.engine.dialect.dbapi
+                if dbapi is not None and isinstance(exc, (dbapi.OperationalError, dbapi.InterfaceError)):
+                    raise StorageUnavailable(f"storage unavailable: {str(exc).strip().splitlines()[0]}") from exc
                 raise
         if not rows:
             with self.engine.connect() as conn:

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app import jsonio
+
+pytestmark = pytest.mark.both_databases
 
 JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}, {"id": "leg-2", "release": 0, "wcet": 1,
                                                                      "deadline": 12}]

@@ -13,6 +13,8 @@ from fastapi.testclient import TestClient
 from app import jsonio
 from app.certs.verify import verify_certificate
 
+pytestmark = pytest.mark.both_databases
+
 
 def post(client: TestClient, path: str, body: Any, headers: dict[str, str]) -> Any:
     return client.post(path, content=json.dumps(body), headers={**headers, "Content-Type": "application/json"})

@@ -16,6 +16,8 @@ from app import jsonio
 from app.config import Settings
 from app.main import create_app
 
+pytestmark = pytest.mark.both_databases
+
 
 def samples(client: TestClient) -> dict[str, list[Any]]:
     r = client.get("/metrics")

@@ -20,6 +20,8 @@ from app.transparency.note import Verifier
 from app.transparency.store import leaf_data
 from app.transparency.tiles import decode_bundle
 
+pytestmark = pytest.mark.both_databases
+
 
 def _append(client: TestClient, n: int) -> None:
     with client.app.state.engine.begin() as conn:  # type: ignore[attr-defined]

@@ -6,11 +6,14 @@ from datetime import datetime, timedelta
 from decimal import Decimal
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app import jsonio
 from app.certs.verify import verify_signed_document
 from app.clock import OffsetClock
+
+pytestmark = pytest.mark.both_databases
 
 D = Decimal
 JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]

@@ -20,6 +20,8 @@ from app.transparency.checkpoint import open_checkpoint
 from app.transparency.note import Verifier
 from app.transparency.verify import ProofError
 
+pytestmark = pytest.mark.both_databases
+
 JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]
 
 

@@ -6,12 +6,15 @@ from collections.abc import Callable
 from datetime import datetime, timedelta, timezone
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlmodel import Session
 
 from app import audit
 from app.auth import create_token
 from app.config import Settings
+
+pytestmark = pytest.mark.both_databases
 
 
 def test_admin_creates_lists_and_revokes_a_token_over_http(client: TestClient, auth: Any,

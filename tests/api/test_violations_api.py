@@ -6,9 +6,12 @@ import json
 import re
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from app import jsonio
+
+pytestmark = pytest.mark.both_databases
 
 
 def post(client: TestClient, body: Any, headers: dict[str, str]) -> Any:
