@@ -6,8 +6,8 @@ that no longer exist are dropped at the next start. A background thread keeps th
 used ones (a DROP DATABASE waits for a checkpoint, ~0.7 s, and a copy takes ~0.3 s; no test waits for either);
 the run waits for the drops at its end. Test databases commit without waiting for the WAL flush
 (`synchronous_commit=off`): that only matters if the server itself crashes, which no test does, and the
-suite runs on a server other runs share. When the server cannot be reached, the PostgreSQL runs skip and the
-summary says so in one line.
+suite runs on a server other runs share. When the server cannot be reached, the tests that need it are
+deselected and the summary says so in one line.
 """
 
 from __future__ import annotations
@@ -88,53 +88,63 @@ SPARES = 2
 
 
 class _Databases:
-    """Makes copies of the template ahead of the tests that take them, and drops used ones, on one thread."""
+    """Makes copies of the template ahead of the tests that take them, and drops used ones (a thread each, so a
+    copy never waits behind a drop's checkpoint)."""
 
     def __init__(self, template: str) -> None:
         self.template = template
         self.ready: queue.Queue[str] = queue.Queue()
-        self.work: queue.Queue[str | None] = queue.Queue()  # "" = make a spare, a name = drop it, None = stop
-        self.thread = threading.Thread(target=self._loop, name="pg-test-databases", daemon=True)
-        self.thread.start()
+        self.to_make: queue.Queue[bool] = queue.Queue()  # True = make a spare, False = stop
+        self.to_drop: queue.Queue[str | None] = queue.Queue()
+        self.threads = [threading.Thread(target=self._make_loop, name="pg-test-copies", daemon=True),
+                        threading.Thread(target=self._drop_loop, name="pg-test-drops", daemon=True)]
+        for t in self.threads:
+            t.start()
         for _ in range(SPARES):
-            self.work.put("")
+            self.to_make.put(True)
 
-    def _loop(self) -> None:
+    def _make_loop(self) -> None:
         with _admin() as conn:
-            while (item := self.work.get()) is not None:
-                if item:
-                    conn.execute(f'DROP DATABASE IF EXISTS "{item}" WITH (FORCE)')
-                    continue
+            while self.to_make.get():
                 name = f"vt_{os.getpid()}_{next(_names)}"
                 try:
-                    conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{self.template}"')
-                    conn.execute(f'ALTER DATABASE "{name}" SET synchronous_commit = off')
+                    self._create(conn, name)
                 except Exception:  # noqa: BLE001 - the test that takes it makes its own and reports the error
                     name = ""
                 self.ready.put(name)
 
+    def _create(self, conn: Any, name: str) -> None:
+        conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{self.template}"')
+        conn.execute(f'ALTER DATABASE "{name}" SET synchronous_commit = off')
+
+    def _drop_loop(self) -> None:
+        with _admin() as conn:
+            while (name := self.to_drop.get()) is not None:
+                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
     def take(self) -> str:
-        self.work.put("")  # the spare for the test after this one
+        self.to_make.put(True)  # the spare for the test after this one
         name = self.ready.get(timeout=120)
         if not name:
             name = f"vt_{os.getpid()}_{next(_names)}"
             with _admin() as conn:
-                conn.execute(f'CREATE DATABASE "{name}" TEMPLATE "{self.template}"')
+                self._create(conn, name)
         return name
 
     def give_back(self, name: str) -> None:
-        self.work.put(name)
+        self.to_drop.put(name)
 
     def finish(self) -> None:
         """Drop the spares and everything queued, then stop."""
-        self.work.put(None)
-        self.thread.join(timeout=120)
-        spares = []
+        self.to_make.put(False)
+        self.threads[0].join(timeout=120)
         while not self.ready.empty():
-            spares.append(self.ready.get())
+            if name := self.ready.get():
+                self.to_drop.put(name)
+        self.to_drop.put(None)
+        self.threads[1].join(timeout=300)
         with contextlib.suppress(Exception), _admin() as conn:
-            for name in [n for n in spares if n] + [self.template]:
-                conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+            conn.execute(f'DROP DATABASE IF EXISTS "{self.template}" WITH (FORCE)')
 
 
 @contextlib.contextmanager
@@ -170,13 +180,29 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
-    if "db_backend" in metafunc.fixturenames and metafunc.definition.get_closest_marker(MARK) is not None:
+    chosen = any(m.args and m.args[0] == "db_backend" for m in metafunc.definition.iter_markers("parametrize"))
+    if not chosen and "db_backend" in metafunc.fixturenames and metafunc.definition.get_closest_marker(MARK):
         metafunc.parametrize("db_backend", BACKENDS, indirect=True)
+
+
+def needs_postgresql(item: pytest.Item) -> bool:
+    callspec = getattr(item, "callspec", None)
+    return (callspec is not None and callspec.params.get("db_backend") == "postgresql") or \
+        "pg_url" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    wanted = [i for i in items if needs_postgresql(i)]
+    if wanted and not reachable():
+        config.hook.pytest_deselected(items=wanted)
+        items[:] = [i for i in items if not needs_postgresql(i)]
+        _state["skipped"] += len(wanted)
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
     finish()
     if _state["skipped"]:
+        u = make_url(SERVER_URL)
         terminalreporter.write_line(
-            f"PostgreSQL unreachable ({_state['error'] or SERVER_URL}): {_state['skipped']} PostgreSQL test runs "
-            "skipped", yellow=True)
+            f"PostgreSQL at {u.host}:{u.port or 5432} is unreachable ({_state['error']}): {_state['skipped']} "
+            "tests that need it were not run", yellow=True)

@@ -13,8 +13,6 @@ from fastapi.testclient import TestClient
 from app import jsonio
 from app.certs.verify import verify_certificate
 
-pytestmark = pytest.mark.both_databases
-
 
 def post(client: TestClient, path: str, body: Any, headers: dict[str, str]) -> Any:
     return client.post(path, content=json.dumps(body), headers={**headers, "Content-Type": "application/json"})
@@ -28,6 +26,7 @@ def count_certs(client: TestClient, headers: dict[str, str]) -> int:
     return len(client.get("/v1/certificates?limit=500", headers=headers).json()["certificates"])
 
 
+@pytest.mark.both_databases
 def test_case_a_is_admitted_with_the_papers_numbers(client: TestClient, auth: Any, cases: Any) -> None:
     fleet = auth("fleet")
     r = post(client, "/v1/admissions", cases["A"]["request"], fleet)
@@ -177,6 +176,7 @@ def test_auth_roles(client: TestClient, auth: Any, cases: Any) -> None:
     assert client.get("/v1/certificates/nope", headers=auth("fleet")).status_code == 404
 
 
+@pytest.mark.both_databases
 def test_idempotency_key_returns_the_first_answer(client: TestClient, auth: Any, cases: Any) -> None:
     fleet = auth("fleet")
     h = {**fleet, "Idempotency-Key": "mission-42"}
@@ -191,6 +191,7 @@ def test_idempotency_key_returns_the_first_answer(client: TestClient, auth: Any,
     assert c.status_code == 422 and c.json()["error"]["field"] == "Idempotency-Key"
 
 
+@pytest.mark.both_databases
 def test_list_filters_and_pagination(client: TestClient, auth: Any, cases: Any) -> None:
     fleet = auth("fleet")
     ids = []
@@ -276,6 +277,7 @@ def test_huge_policy_periods_are_422_not_500(client: TestClient, auth: Any, case
         assert r.status_code == 422 and r.json()["error"]["field"] == field, r.text
 
 
+@pytest.mark.both_databases
 def test_recertify_merges_a_policy_override_over_the_old_policy(client: TestClient, auth: Any, cases: Any) -> None:
     fleet = auth("fleet")
     req = dict(cases["A"]["request"], policy={"alpha": 0.8, "k": 7})

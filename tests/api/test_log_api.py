@@ -20,8 +20,6 @@ from app.transparency.note import Verifier
 from app.transparency.store import leaf_data
 from app.transparency.tiles import decode_bundle
 
-pytestmark = pytest.mark.both_databases
-
 
 def _append(client: TestClient, n: int) -> None:
     with client.app.state.engine.begin() as conn:  # type: ignore[attr-defined]
@@ -41,6 +39,7 @@ def _leaves(client: TestClient) -> merkle.MemoryTree:
     return t
 
 
+@pytest.mark.both_databases
 def test_key_and_checkpoint_of_a_new_log(client: TestClient, settings: Settings) -> None:
     key = client.get("/v1/log/key")
     assert key.status_code == 200 and key.headers["content-type"].startswith("text/plain")
@@ -53,6 +52,7 @@ def test_key_and_checkpoint_of_a_new_log(client: TestClient, settings: Settings)
     assert checkpoint.size == 0 and checkpoint.root_hash == merkle.EMPTY_ROOT
 
 
+@pytest.mark.both_databases
 def test_checkpoint_tiles_and_bundles_agree_with_the_ledger(client: TestClient) -> None:
     _append(client, 300)
     _publish(client)
@@ -72,6 +72,7 @@ def test_checkpoint_tiles_and_bundles_agree_with_the_ledger(client: TestClient) 
     assert [merkle.leaf_hash(e) for e in decode_bundle(bundle.content)] == mem.leaves[256:300]
 
 
+@pytest.mark.both_databases
 def test_proofs_verify_against_the_checkpoint(client: TestClient) -> None:
     _append(client, 40)
     _publish(client)
@@ -128,6 +129,7 @@ def test_the_read_api_needs_no_token_and_ignores_a_bad_one(client: TestClient) -
     assert r.status_code == 200
 
 
+@pytest.mark.both_databases
 def test_an_entry_too_long_for_an_entry_bundle_is_refused_at_ingestion(client: TestClient, auth: Any) -> None:
     r = client.post("/v1/admissions", content=json.dumps({"robot_id": "amr-1", "jobs": [
         {"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}),
@@ -152,6 +154,7 @@ def test_an_entry_too_long_for_an_entry_bundle_is_refused_at_ingestion(client: T
     assert len(decode_bundle(bundle.content)[-1]) > 60_000
 
 
+@pytest.mark.both_databases
 def test_readiness_and_metrics_report_the_checkpoint(client: TestClient) -> None:
     _append(client, 3)
     _publish(client)

@@ -16,8 +16,6 @@ from app.certs.jws import TYP_REVOCATIONS, verify_jws
 from app.config import Settings
 from app.main import create_app
 
-pytestmark = pytest.mark.both_databases
-
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:

@@ -19,8 +19,6 @@ from app.ledger.hashing import (
 )
 from app.policy.rules import CertificatePolicy
 
-pytestmark = pytest.mark.both_databases
-
 D = Decimal
 T = "2025-12-13T12:00:00.000000Z"
 

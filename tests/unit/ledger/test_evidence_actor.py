@@ -9,8 +9,6 @@ import pytest
 from app.ledger.evidence import with_actor, without_actor
 from app.ledger.hashing import canonical_body
 
-pytestmark = pytest.mark.both_databases
-
 TUPLE = canonical_body({"seq": 3, "t": "1.5", "property_id": "p", "job_id": "leg-}1", "robustness": "-0.25",
                         "pta_hash": "sha256:" + "0" * 64, "diag": {"a": "b"}})
 

@@ -17,8 +17,6 @@ from app.auth import create_token
 from app.config import Settings
 from app.main import create_app
 
-pytestmark = pytest.mark.both_databases
-
 MISSION = {"robot_id": "r1", "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ from app.certificates.service import Lifecycle
 from app.certs.keys import KeyStore
 from app.clock import ManualClock
 from app.config import Settings
-from app.db import make_engine, upgrade
+from app.db import make_engine, run, upgrade
 from app.errors import InvalidInput
 from app.ledger import repository
 from app.ledger.core import Ledger
@@ -27,10 +28,10 @@ D = Decimal
 
 
 class Env:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, url: str | None = None) -> None:
         self.path = path
         path.mkdir(parents=True, exist_ok=True)
-        self.url = f"sqlite:///{path / 'veriros.db'}"
+        self.url = url or f"sqlite:///{path / 'veriros.db'}"
         upgrade(self.url)
         self.engine = make_engine(self.url)
         self.read = make_engine(self.url, begin="DEFERRED")
@@ -65,13 +66,13 @@ class Env:
 
     def snapshot(self) -> tuple[list[Any], list[Any], int]:
         """Everything the worker produced: status rows, its ledger entries (without timestamps), the cursor."""
-        raw = sqlite3.connect(self.path / "veriros.db")
-        rows = raw.execute("SELECT certificate_id, status, reason, property_id, since_seq, revoked_seq, state "
-                           "FROM certificate_status ORDER BY certificate_id").fetchall()
-        entries = raw.execute("SELECT kind, certificate_id, body FROM ledger_entries "
-                              "WHERE kind IN ('status', 'revocation') ORDER BY seq").fetchall()
-        cursor = raw.execute("SELECT cursor FROM policy_worker").fetchone()[0]
-        raw.close()
+        with self.read.connect() as conn:
+            rows = [tuple(r) for r in run(
+                conn, "SELECT certificate_id, status, reason, property_id, since_seq, revoked_seq, state "
+                      "FROM certificate_status ORDER BY certificate_id").fetchall()]
+            entries = [tuple(r) for r in run(conn, "SELECT kind, certificate_id, body FROM ledger_entries "
+                                                   "WHERE kind IN ('status', 'revocation') ORDER BY seq").fetchall()]
+            cursor = run(conn, "SELECT cursor FROM policy_worker").fetchone()[0]
         return rows, entries, cursor
 
 
@@ -85,9 +86,17 @@ def prob(seq: int, failures: int, trials: int) -> dict[str, Any]:
             "counters": {"failures": failures, "trials": trials}}
 
 
+pytestmark = pytest.mark.both_databases
+
+
 @pytest.fixture
-def env(tmp_path: Path) -> Env:
-    return Env(tmp_path / "a")
+def env(tmp_path: Path, settings: Settings) -> Iterator[Env]:
+    """On the test's database (SQLite, or PostgreSQL for the second run)."""
+    e = Env(tmp_path / "a", settings.database_url)
+    yield e
+    e.ledger.stop()
+    e.engine.dispose()
+    e.read.dispose()
 
 
 def test_worker_applies_evidence_in_ledger_order_and_names_the_cause(env: Env) -> None:

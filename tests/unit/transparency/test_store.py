@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import sqlite3
-from pathlib import Path
+from collections.abc import Iterator
 
 import pytest
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 
+from app.config import Settings
 from app.db import make_engine, upgrade
 from app.ledger import repository
 from app.ledger.hashing import canonical_body
@@ -16,12 +16,16 @@ from app.transparency import merkle, store
 from app.transparency.merkle import MemoryTree, ProofError
 from app.transparency.tiles import TileRef, decode_bundle
 
+pytestmark = pytest.mark.both_databases
+
 
 @pytest.fixture
-def engine(tmp_path: Path) -> Engine:
-    url = f"sqlite:///{tmp_path / 'v.db'}"
-    upgrade(url)
-    return make_engine(url)
+def engine(settings: Settings) -> Iterator[Engine]:
+    """The test's database at head (SQLite, or PostgreSQL for the second run)."""
+    upgrade(settings.database_url)
+    e = make_engine(settings.database_url)
+    yield e
+    e.dispose()
 
 
 def _append(engine: Engine, n: int, start: int = 0) -> None:
@@ -113,29 +117,29 @@ def test_tiles_and_bundles_are_served_only_inside_the_published_tree(engine: Eng
         assert store.read_bundle(conn, TileRef(None, 2, 1), 300) is None
 
 
-def test_the_database_refuses_rewriting_tiles(engine: Engine, tmp_path: Path) -> None:
+def test_the_database_refuses_rewriting_tiles(engine: Engine) -> None:
     _append(engine, 260)
-    raw = sqlite3.connect(tmp_path / "v.db")
-    with pytest.raises(sqlite3.IntegrityError, match="may only grow"):
-        raw.execute("UPDATE tlog_tiles SET hashes = zeroblob(8192) WHERE level = 0 AND idx = 0")
-    with pytest.raises(sqlite3.IntegrityError, match="may only grow"):
-        raw.execute("UPDATE tlog_tiles SET hashes = zeroblob(160) WHERE level = 0 AND idx = 1")
-    with pytest.raises(sqlite3.IntegrityError, match="append-only"):
-        raw.execute("DELETE FROM tlog_tiles")
-    with pytest.raises(sqlite3.IntegrityError, match="may only grow"):
-        raw.execute("UPDATE tlog_tiles SET hashes = substr(hashes, 1, 32) WHERE level = 0 AND idx = 1")
-    raw.close()
+    zeros = "zeroblob({})" if engine.dialect.name == "sqlite" else "decode(repeat('00', {}), 'hex')"
+    for stmt, refusal in ((f"UPDATE tlog_tiles SET hashes = {zeros.format(8192)} WHERE level = 0 AND idx = 0",
+                           "may only grow"),
+                          (f"UPDATE tlog_tiles SET hashes = {zeros.format(160)} WHERE level = 0 AND idx = 1",
+                           "may only grow"),
+                          ("DELETE FROM tlog_tiles", "append-only"),
+                          ("UPDATE tlog_tiles SET hashes = substr(hashes, 1, 32) WHERE level = 0 AND idx = 1",
+                           "may only grow")):
+        with pytest.raises(DBAPIError, match=refusal), engine.begin() as conn:
+            conn.exec_driver_sql(stmt)
 
 
-def test_a_ledger_from_before_the_tree_is_caught_up(engine: Engine, tmp_path: Path) -> None:
+def test_a_ledger_from_before_the_tree_is_caught_up(engine: Engine) -> None:
     _append(engine, 10)
     store.clear_caches()
     # Simulate a database whose entries were appended before migration 0003 (tree empty, ledger not).
-    raw = sqlite3.connect(tmp_path / "v.db")
-    raw.execute("DROP TRIGGER tlog_tiles_no_delete")
-    raw.execute("DELETE FROM tlog_tiles")
-    raw.commit()
-    raw.close()
+    with engine.begin() as conn:
+        pg = conn.dialect.name == "postgresql"
+        conn.exec_driver_sql("DROP TRIGGER tlog_tiles_guard ON tlog_tiles" if pg
+                             else "DROP TRIGGER tlog_tiles_no_delete")
+        conn.exec_driver_sql("DELETE FROM tlog_tiles")
     _append(engine, 5, start=10)
     mem = _memory(engine)
     with engine.connect() as conn:
@@ -150,11 +154,12 @@ def test_a_tree_ahead_of_the_ledger_is_an_error(engine: Engine) -> None:
         repository.append(conn, [("evidence", "c-1", "{}")], "2026-12-16T12:00:00.000000Z")
 
 
-def test_an_append_by_another_engine_is_seen_by_the_next_append(engine: Engine, tmp_path: Path) -> None:
+def test_an_append_by_another_engine_is_seen_by_the_next_append(engine: Engine) -> None:
     # Two processes on one database: each append must build on the other's tiles, not on a remembered edge.
-    other = make_engine(f"sqlite:///{tmp_path / 'v.db'}")
+    other = make_engine(engine.url.render_as_string(hide_password=False))
     _append(engine, 100)
     _append(other, 200, start=100)
+    other.dispose()
     _append(engine, 50, start=300)
     mem = _memory(engine)
     with engine.connect() as conn:
