@@ -1,8 +1,10 @@
-"""SQL for the ledger and the policy tables (SQLite; plain driver SQL on a SQLAlchemy Connection, for speed).
+"""SQL for the ledger and the policy tables (plain driver SQL through `app.db.run`, for speed; SQLite and
+PostgreSQL alike).
 
 Appends (`append`) must run inside a write transaction that took the lock before reading the head: on the
-project's write engine every transaction starts with BEGIN IMMEDIATE (app/db.py), so two writers never read
-the same head and the chain cannot fork (the insert trigger of migration 0002 would refuse it anyway).
+project's write engine every transaction starts by taking it (BEGIN IMMEDIATE on SQLite, the advisory lock on
+PostgreSQL; app/db.py), so two writers never read the same head and the chain cannot fork (the insert
+trigger of migration 0002 would refuse it anyway).
 """
 
 from __future__ import annotations
@@ -89,7 +91,10 @@ def verify(conn: Connection) -> VerifyResult:
 
 
 def triggers(conn: Connection) -> list[str]:
-    """Names of the SQLite triggers in the database (tests check the append-only ones exist)."""
+    """Names of the triggers in the database (tests check the append-only ones exist)."""
+    if conn.dialect.name == "postgresql":
+        return [r[0] for r in _rows(conn, "SELECT DISTINCT tgname FROM pg_trigger WHERE NOT tgisinternal "
+                                          "ORDER BY tgname")]
     return [r[0] for r in _rows(conn, "SELECT name FROM sqlite_master WHERE type = 'trigger' ORDER BY name")]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import threading
+from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
 
@@ -26,10 +27,17 @@ T = "2025-12-13T12:00:00.000000Z"
 
 
 @pytest.fixture
-def db(tmp_path: Path) -> tuple[str, Engine]:
-    url = f"sqlite:///{tmp_path / 'veriros.db'}"
-    upgrade(url)
-    return url, make_engine(url)
+def db(tmp_path: Path, db_backend: str, request: pytest.FixtureRequest) -> Iterator[tuple[str, Engine]]:
+    """A migrated database: SQLite at tmp_path/veriros.db (tests open the file directly), or the test's own
+    PostgreSQL database for the second run of a `both_databases` test."""
+    if db_backend == "postgresql":
+        url = request.getfixturevalue("settings").database_url
+    else:
+        url = f"sqlite:///{tmp_path / 'veriros.db'}"
+        upgrade(url)
+    engine = make_engine(url)
+    yield url, engine
+    engine.dispose()
 
 
 def _append(engine: Engine, n: int, start: int = 0) -> None:
@@ -37,6 +45,7 @@ def _append(engine: Engine, n: int, start: int = 0) -> None:
         repository.append(conn, [("evidence", "c", canonical_body({"i": start + i})) for i in range(n)], T)
 
 
+@pytest.mark.both_databases
 def test_append_only_triggers_exist_after_upgrade_head(db: tuple[str, Engine]) -> None:
     with db[1].connect() as conn:
         names = set(repository.triggers(conn))
@@ -99,6 +108,7 @@ def test_a_deleted_row_is_found(db: tuple[str, Engine], tmp_path: Path) -> None:
         assert repository.verify(conn).to_dict() == {"ok": False, "entries": 4, "first_bad_seq": 4}
 
 
+@pytest.mark.both_databases
 def test_concurrent_appenders_never_fork_the_chain(db: tuple[str, Engine]) -> None:
     url = db[0]
     engines = [make_engine(url) for _ in range(4)]
@@ -116,12 +126,15 @@ def test_concurrent_appenders_never_fork_the_chain(db: tuple[str, Engine]) -> No
         t.start()
     for t in threads:
         t.join()
+    for e in engines:
+        e.dispose()
     assert not errors
     with db[1].connect() as conn:
         assert repository.verify(conn).to_dict() == {"ok": True, "entries": 300, "first_bad_seq": None}
         assert repository.head(conn).seq == 300
 
 
+@pytest.mark.both_databases
 def test_empty_ledger_head_and_range(db: tuple[str, Engine]) -> None:
     with db[1].connect() as conn:
         assert repository.head(conn).to_dict() == {"seq": 0, "hash": "0" * 64}
