@@ -1,8 +1,9 @@
 """The policy worker: applies app/policy/rules.py to the ledger in ledger order, exactly once (SPEC §7).
 
 Each pass reads the entries after the durable cursor (a read snapshot), folds the evidence of each certificate
-into its stored policy state, and then, in ONE write transaction (BEGIN IMMEDIATE), appends the status-change
-entries, stores the new states and statuses, and advances the cursor. A crash before that commit leaves
+into its stored policy state, and then, in ONE write transaction (under the write lock: BEGIN IMMEDIATE on
+SQLite, the advisory lock on PostgreSQL), appends the status-change entries, stores the new states and
+statuses, and advances the cursor. A crash before that commit leaves
 nothing behind and the pass is redone from the same cursor and the same states; after it, nothing is redone.
 So the statuses after any crash are those of an uninterrupted run.
 

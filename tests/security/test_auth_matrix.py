@@ -94,6 +94,7 @@ def callers(client: TestClient, make_token: Callable[..., str]) -> dict[str, dic
     }
 
 
+@pytest.mark.both_databases
 @pytest.mark.parametrize("ep", ENDPOINTS, ids=lambda e: e.label)
 def test_every_role_gets_the_answer_spec_names(client: TestClient, callers: dict[str, dict[str, str]],
                                                ep: Endpoint) -> None:
@@ -138,6 +139,7 @@ def test_a_refused_caller_changes_nothing(client: TestClient, callers: dict[str,
     assert client.get(f"/v1/certificates/{cert['id']}/status").json()["status"] == "valid"
 
 
+@pytest.mark.both_databases
 def test_a_robot_cannot_see_another_robots_certificate_in_any_form(client: TestClient,
                                                                    callers: dict[str, dict[str, str]]) -> None:
     """The other robot learns nothing beyond 403: no payload, no JWS, no evidence in the error body."""
