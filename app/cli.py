@@ -341,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from sqlalchemy.exc import OperationalError
+
     from app.datadir import UnsafeDataDir
 
     args = build_parser().parse_args(argv)
@@ -359,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
         return _err(exc.message)
     except UnsafeDataDir as exc:
         return _err(exc.message)
+    except OperationalError as exc:  # the database cannot be opened (server down, wrong URL, no such database)
+        return _err(f"cannot use the database: {str(exc.orig).strip().splitlines()[0]}")
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
