@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from app.db import make_engine, upgrade
 from app.ui import queries
 
@@ -33,6 +35,7 @@ def test_pretty_json_keeps_exact_decimals() -> None:
     assert "1E-7" not in text and "0.0000001" in text
 
 
+@pytest.mark.both_databases
 def test_page_applies_expiry_with_an_injected_clock(client, auth, cases) -> None:  # type: ignore[no-untyped-def]
     from datetime import datetime, timedelta, timezone
 
