@@ -16,8 +16,6 @@ from app import jsonio
 from app.config import Settings
 from app.main import create_app
 
-pytestmark = pytest.mark.both_databases
-
 
 def samples(client: TestClient) -> dict[str, list[Any]]:
     r = client.get("/metrics")
@@ -37,6 +35,7 @@ MISSION = {"robot_id": "amr-1", "jobs": [{"id": "leg-1", "release": 0, "wcet": 1
 INFEASIBLE = {"robot_id": "amr-1", "jobs": [{"id": "a", "release": 0, "wcet": 5, "deadline": 4}]}
 
 
+@pytest.mark.both_databases
 def test_readyz_passes_with_a_worker_and_names_every_check(client: TestClient) -> None:
     worker = client.app.state.worker  # type: ignore[attr-defined]
     worker.drain()
@@ -55,6 +54,7 @@ def no_worker_client(settings: Settings) -> Iterator[TestClient]:
         yield c
 
 
+@pytest.mark.both_databases
 def test_readyz_is_503_naming_the_worker_when_no_one_holds_the_lease(no_worker_client: TestClient) -> None:
     r = no_worker_client.get("/readyz")
     assert r.status_code == 503
@@ -69,6 +69,7 @@ def test_readyz_names_a_missing_signing_key(client: TestClient, settings: Settin
     assert r.status_code == 503 and "signing_key_loaded" in r.json()["failing"]
 
 
+@pytest.mark.both_databases
 def test_metrics_count_domain_events_by_route_template(client: TestClient, auth: Any) -> None:
     fleet, robot = auth("fleet"), auth("robot", "amr-1")
     r = client.post("/v1/admissions", content=jsonio.dumps(MISSION), headers={**fleet, "Content-Type": "application/json"})

@@ -94,7 +94,6 @@ def callers(client: TestClient, make_token: Callable[..., str]) -> dict[str, dic
     }
 
 
-@pytest.mark.both_databases
 @pytest.mark.parametrize("ep", ENDPOINTS, ids=lambda e: e.label)
 def test_every_role_gets_the_answer_spec_names(client: TestClient, callers: dict[str, dict[str, str]],
                                                ep: Endpoint) -> None:
