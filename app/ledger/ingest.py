@@ -155,9 +155,12 @@ class GroupCommitter:
 
 def _shared_error(exc: BaseException) -> BaseException:
     """A fresh exception per waiting request (one instance must not be raised in several threads)."""
-    from sqlalchemy.exc import OperationalError
+    from sqlalchemy.exc import InterfaceError, OperationalError, TimeoutError
 
-    if isinstance(exc, (OperationalError, sqlite3.OperationalError)):
-        orig = getattr(exc, "orig", exc)
-        return StorageUnavailable(f"storage unavailable: {orig}")
+    # Lock timeout, lost or refused connection, no pooled connection free in time: the database is unavailable
+    # for now (503 with Retry-After), nothing of the group was committed.
+    if isinstance(exc, (OperationalError, InterfaceError, TimeoutError, sqlite3.OperationalError)):
+        orig = getattr(exc, "orig", None) or exc
+        text = str(orig).strip()
+        return StorageUnavailable(f"storage unavailable: {text.splitlines()[0] if text else type(orig).__name__}")
     return InternalError(f"evidence commit failed: {type(exc).__name__}", error_id=uuid.uuid4().hex)
