@@ -23,10 +23,15 @@ import veriros_bridge.verify  # noqa: F401
 from veriros_bridge.errors import StlError
 from veriros_bridge.monitor import compile_monitor
 
+# The streaming fragment runs everywhere (on Python 3.13 without RTAMT, through stl_syntax); what needs RTAMT's
+# own interpreter says so where RTAMT is missing.
+m = compile_monitor("always(eventually[0:2](x <= 1))", ["x"])
+assert [m.update(k, [v]) for k, v in enumerate([0.0, 2.0, 3.0, 0.5])][2:] == [1.0, 0.5], "wrong values"
+engine = m.engine
 try:
-    engine = compile_monitor("always(x <= 1)", ["x"]).engine
-except StlError as exc:  # Python 3.13: no RTAMT, and the error says so
-    assert sys.version_info >= (3, 13) and "needs RTAMT" in exc.message, exc.message
-    engine = "unavailable (no RTAMT on this Python)"
+    compile_monitor("rise(x > 1)", ["x"])
+except StlError as exc:
+    assert sys.version_info >= (3, 13) and "RTAMT is not installed" in exc.message, exc.message
+    engine += " (no RTAMT on this Python: its interpreter's operators are refused)"
 print(f"veriros-bridge on Python {sys.version.split()[0]}: installs alone, runs, stl monitor {engine}")
 PY

@@ -43,6 +43,7 @@ from decimal import Decimal
 from fractions import Fraction
 from typing import Any, Protocol
 
+from veriros_bridge import stl_syntax
 from veriros_bridge.errors import StlError
 
 STREAMING = "streaming"
@@ -93,17 +94,57 @@ def _nodes(node: Any) -> list[Any]:
     return out
 
 
-def _parsed_spec(formula: str, signals: Sequence[str], period_ns: int) -> Any:
-    """An RTAMT discrete-time specification, parsed, with the signals declared as floats."""
-    try:
-        import rtamt  # type: ignore[import-untyped]  # deferred: the ANTLR runtime is slow to import
-    except ImportError:
-        raise StlError(f"stl property {formula!r} needs RTAMT, which is not installed here (RTAMT 0.4 does not "
-                       "install on Python 3.13; run the bridge on Python 3.10-3.12 for stl properties)") from None
+def _kind(node: Any) -> str:
+    """A node's kind: RTAMT's AST class name, or the same name on a `stl_syntax.Node`."""
+    return node.kind if isinstance(node, stl_syntax.Node) else type(node).__name__
 
+
+def rtamt_available() -> bool:
+    """Whether RTAMT imports here (RTAMT 0.4 does not install on Python 3.13)."""
+    try:
+        import rtamt  # noqa: F401  # deferred: the ANTLR runtime is slow to import
+    except ImportError:
+        return False
+    return True
+
+
+def _check_signals(signals: Sequence[str]) -> None:
     for name in signals:
         if not name.isidentifier():
             raise StlError(f"signal name {name!r} is not an identifier RTAMT can use")
+
+
+def _check_tree(root: Any, signals: Sequence[str], formula: str) -> None:
+    """Every name is a signal, and no bound carries a unit (whichever parser read the formula)."""
+    unknown = sorted({n.var for n in _nodes(root) if _kind(n) == "Variable"} - set(signals))
+    if unknown:
+        raise StlError(f"formula {formula!r} uses {', '.join(unknown)}, which its signals do not name")
+    for n in _nodes(root):
+        if getattr(n, "begin_unit", "") or getattr(n, "end_unit", ""):
+            raise StlError(f"formula {formula!r}: write time bounds in seconds without a unit "
+                           f"(RTAMT's online pastifier drops units, as in {n.name})")
+
+
+def _parsed(formula: str, signals: Sequence[str], period_ns: int) -> tuple[Any, Any]:
+    """The formula's tree and its RTAMT specification; without RTAMT, `stl_syntax`'s tree and None."""
+    if rtamt_available():
+        spec = _parsed_spec(formula, signals, period_ns)
+        return spec.ast.specs[0], spec
+    _check_signals(signals)
+    root = stl_syntax.parse(formula)
+    _check_tree(root, signals, formula)
+    return root, None
+
+
+def _parsed_spec(formula: str, signals: Sequence[str], period_ns: int) -> Any:
+    """An RTAMT discrete-time specification, parsed, with the signals declared as floats."""
+    try:
+        import rtamt
+    except ImportError:
+        raise StlError(f"stl property {formula!r}: this needs RTAMT, which is not installed here (RTAMT 0.4 "
+                       "does not install on Python 3.13; run the bridge on Python 3.10-3.12 for it)") from None
+
+    _check_signals(signals)
     spec = rtamt.StlDiscreteTimeSpecification()
     for name in signals:
         spec.declare_var(name, "float")
@@ -115,14 +156,7 @@ def _parsed_spec(formula: str, signals: Sequence[str], period_ns: int) -> Any:
         raise StlError(f"formula {formula!r} uses {exc.args[0]}, which its signals do not name") from None
     except Exception as exc:  # noqa: BLE001 - RTAMT reports parse errors as bare Exceptions
         raise StlError(f"RTAMT cannot parse {formula!r}: {_why(exc)}") from None
-    root = spec.ast.specs[0]
-    unknown = sorted({n.var for n in _nodes(root) if type(n).__name__ == "Variable"} - set(signals))
-    if unknown:
-        raise StlError(f"formula {formula!r} uses {', '.join(unknown)}, which its signals do not name")
-    for n in _nodes(root):
-        if getattr(n, "begin_unit", "") or getattr(n, "end_unit", ""):
-            raise StlError(f"formula {formula!r}: write time bounds in seconds without a unit "
-                           f"(RTAMT's online pastifier drops units, as in {n.name})")
+    _check_tree(spec.ast.specs[0], signals, formula)
     return spec
 
 
@@ -136,7 +170,7 @@ def _steps(node: Any, bound: Any, period_ns: int, formula: str) -> int:
 
 def _horizon(node: Any, period_ns: int, formula: str) -> int:
     """Samples of look-ahead a node needs (RTAMT's horizon, in steps); StlError for unbounded future."""
-    kind = type(node).__name__
+    kind = _kind(node)
     children = getattr(node, "children", ()) or ()
     below = max((_horizon(c, period_ns, formula) for c in children), default=0)
     if kind in ("TimedAlways", "TimedEventually", "TimedUntil"):
@@ -148,13 +182,14 @@ def _horizon(node: Any, period_ns: int, formula: str) -> int:
     return below
 
 
-def _strip_invariant(spec: Any) -> bool:
-    """Replace a top-level unbounded `always(psi)` by `psi`; True when it did."""
-    top = spec.ast.specs[0]
-    if type(top).__name__ == "Always":
-        spec.ast.specs = [top.children[0]]
-        return True
-    return False
+def _strip_invariant(root: Any, spec: Any) -> tuple[Any, bool]:
+    """A top-level unbounded `always(psi)` replaced by `psi` (in RTAMT's specification too): (root, whether)."""
+    if _kind(root) == "Always":
+        root = root.children[0]
+        if spec is not None:
+            spec.ast.specs = [root]
+        return root, True
+    return root, False
 
 
 @dataclass(frozen=True)
@@ -219,9 +254,6 @@ class _Codegen:
     """
 
     def __init__(self, signals: Sequence[str], period_ns: int, formula: str) -> None:
-        from rtamt.semantics.enumerations.comp_oper import StlComparisonOperator  # type: ignore[import-untyped]
-
-        self.cmp = StlComparisonOperator
         self.index = {name: i for i, name in enumerate(signals)}
         self.nsignals = len(signals)
         self.period_ns = period_ns
@@ -241,9 +273,9 @@ class _Codegen:
         self.body.append("        " + "    " * indent + line)
 
     def visit(self, node: Any) -> tuple[str, int]:
-        handler = getattr(self, "_" + type(node).__name__, None)
+        handler = getattr(self, "_" + _kind(node), None)
         if handler is None:
-            raise _Unsupported(f"operator {type(node).__name__} ({node.name})")
+            raise _Unsupported(f"operator {_kind(node)} ({node.name})")
         out: tuple[str, int] = handler(node)
         return out
 
@@ -287,14 +319,16 @@ class _Codegen:
         return out, hz
 
     def _Predicate(self, node: Any) -> tuple[str, int]:
-        op, c = node.operator.value, self.cmp
-        if op == c.EQ.value:
+        # RTAMT's StlComparisonOperator values (stl_syntax.COMPARISONS gives the same numbers)
+        op = node.operator if isinstance(node.operator, int) else node.operator.value
+        c = stl_syntax.COMPARISONS
+        if op == c["=="]:
             return self._binary(node, "- abs({l} - {r})")
-        if op == c.NEQ.value:
+        if op == c["!=="]:
             return self._binary(node, "abs({l} - {r})")
-        if op in (c.LEQ.value, c.LESS.value):
+        if op in (c["<="], c["<"]):
             return self._binary(node, "{r} - {l}")
-        if op in (c.GEQ.value, c.GREATER.value):
+        if op in (c[">="], c[">"]):
             return self._binary(node, "{l} - {r}")
         raise _Unsupported(f"comparison {op}")
 
@@ -421,7 +455,7 @@ def _rtamt_online_problem(root: Any, period_ns: int, formula: str) -> str | None
     """Why RTAMT's online monitor would not give RTAMT's offline values for this formula, or None."""
     seen: set[str] = set()
     for n in _nodes(root):
-        if type(n).__name__ in _TEMPORAL:
+        if _kind(n) in _TEMPORAL:
             if n.name in seen:
                 return (f"it repeats the temporal subformula {n.name}, and RTAMT keys operator state by "
                         "subformula text, so both copies would share (and double-feed) one buffer")
@@ -435,7 +469,7 @@ def _rtamt_alignment_problem(node: Any, period_ns: int, formula: str) -> str | N
     horizons = [_horizon(c, period_ns, formula) for c in children]
     if len(set(horizons)) > 1:
         return f"its subformulas {', '.join(c.name for c in children)} have different horizons"
-    if type(node).__name__ in _PAST and any(horizons):
+    if _kind(node) in _PAST and any(horizons):
         return f"the past operator in {node.name} ranges over a future one"
     for c in children:
         problem = _rtamt_alignment_problem(c, period_ns, formula)
@@ -455,9 +489,8 @@ def compile_monitor(formula: str, signals: Sequence[str], period_s: Fraction | D
         raise StlError(f"unknown monitor engine {engine!r}")
     signals = tuple(signals)
     period_ns = period_ns_of(period_s)
-    spec = _parsed_spec(formula, signals, period_ns)
-    invariant = _strip_invariant(spec)
-    root = spec.ast.specs[0]
+    root, spec = _parsed(formula, signals, period_ns)
+    root, invariant = _strip_invariant(root, spec)
     delay = _horizon(root, period_ns, formula)
     why_not = "engine 'rtamt' requested"
     if engine != RTAMT:
@@ -470,6 +503,9 @@ def compile_monitor(formula: str, signals: Sequence[str], period_s: Fraction | D
         else:
             assert hz == delay
             return StreamingMonitor(step, signals, delay, invariant, source)
+    if spec is None:
+        raise StlError(f"formula {formula!r} needs RTAMT's interpreter ({why_not}), and RTAMT is not installed "
+                       "here (RTAMT 0.4 does not install on Python 3.13; the streaming fragment runs without it)")
     problem = _rtamt_online_problem(root, period_ns, formula)
     if problem:
         raise StlError(f"formula {formula!r} cannot be monitored online: it needs RTAMT's interpreter "
