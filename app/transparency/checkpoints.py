@@ -1,7 +1,11 @@
 """Signed checkpoints of the stored tree: publish (sign, get cosignatures, store), read the latest (SPEC §13).
 
 A checkpoint is published when the tree grew since the last one, at most every `interval_ms` (measured
-against the latest stored checkpoint, so several API processes on one database share the rate). The note is
+against the latest stored checkpoint, so several API processes on one database share the rate) — or, when the
+new entries hold a decision (a status change, a revocation, an admission), after only `PROMPT_MS`: a robot
+or an auditor waits for the proof of a decision, not of evidence, and decisions are few beside the evidence,
+so they can be published promptly without multiplying checkpoints by the evidence rate. The thread looks
+every `POLL_MS`, so it also sees entries appended by other processes (the worker child, other API processes). The note is
 signed over a *committed* tree size (the tree is written in the ledger's own transaction), submitted to the
 witnesses, and stored with the cosignatures obtained; the database refuses a smaller size than the latest.
 A crash anywhere in between loses nothing: the entries and tiles are committed, and the next checkpoint is
@@ -28,6 +32,11 @@ from app.transparency.note import Signer
 log = logging.getLogger("veriros.transparency")
 
 _LATEST = text("SELECT size, root_hash, note, created_ms FROM tlog_checkpoints ORDER BY size DESC LIMIT 1")
+# Entries after `after` that are not evidence (the first one is enough); read only over new seqs (see _pending).
+_DECISION_AFTER = text("SELECT seq FROM ledger_entries WHERE seq > :after AND seq <= :size AND kind != 'evidence' "
+                       "ORDER BY seq LIMIT 1")
+PROMPT_MS = 50   # least time between two checkpoints when a decision waits for one
+POLL_MS = 20     # how often the thread looks for new entries
 _INSERT = text("INSERT INTO tlog_checkpoints (size, root_hash, origin, note, created_at, created_ms) "
                "VALUES (:size, :root_hash, :origin, :note, :created_at, :created_ms)")
 
@@ -81,6 +90,7 @@ class Checkpointer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._scanned = 0   # every entry up to here was looked at for decisions (none pending among them)
 
     # ------------------------------------------------------------------------------------------------ one step
 
@@ -94,16 +104,17 @@ class Checkpointer:
             with self.read_engine.connect() as conn:
                 size = store.tree_size(conn)
                 last = latest(conn)
-            if last is not None:
-                if size < last.size:
-                    self._report(f"the tree has {size} leaves but checkpoint {last.size} was published: "
-                                 "the database was rolled back or replaced; no checkpoint is signed")
-                    return None
-                if size == last.size:
-                    return None
-                if not force and now_ms - last.created_ms < self.interval_ms:
-                    return None
-            with self.read_engine.connect() as conn:
+                if last is not None:
+                    if size < last.size:
+                        self._report(f"the tree has {size} leaves but checkpoint {last.size} was published: "
+                                     "the database was rolled back or replaced; no checkpoint is signed")
+                        return None
+                    if size == last.size:
+                        return None
+                    since = now_ms - last.created_ms
+                    if not force and since < self.interval_ms and (
+                            since < PROMPT_MS or not self._decision_pending(conn, last.size, size)):
+                        return None
                 root = store.root_hash(conn, size)
             note = sign_checkpoint(Checkpoint(self.signer.name, size, root), self.signer)
             if self.submitter is not None:
@@ -119,6 +130,18 @@ class Checkpointer:
             self.problem = None
             return made
 
+    def _decision_pending(self, conn: Connection, covered: int, size: int) -> bool:
+        """Whether an entry in (covered, size] is a decision; looks at each new entry once."""
+        after = max(covered, self._scanned)
+        if after >= size:
+            return False
+        found = conn.execute(_DECISION_AFTER, {"after": after, "size": size}).fetchone()
+        if found is None:
+            self._scanned = size
+            return False
+        self._scanned = int(found[0]) - 1
+        return True
+
     def _consistency(self, old_size: int, new_size: int) -> list[bytes]:
         with self.read_engine.connect() as conn:
             return store.consistency_proof(conn, old_size, new_size)
@@ -131,7 +154,7 @@ class Checkpointer:
     # ------------------------------------------------------------------------------------------------ thread
 
     def wake(self) -> None:
-        """Called after a ledger append: publish as soon as the interval allows."""
+        """Called after a ledger append in this process: look now rather than at the next poll."""
         self._wake.set()
 
     def start(self) -> Checkpointer:
@@ -152,27 +175,17 @@ class Checkpointer:
             self._thread = None
 
     def _run(self) -> None:
-        interval = self.interval_ms / 1000
+        poll = min(POLL_MS, self.interval_ms) / 1000
         while not self._stop.is_set():
-            self._wake.wait(timeout=interval)
+            self._wake.wait(timeout=poll)
             if self._stop.is_set():
                 return
             self._wake.clear()
             try:
-                if self.publish_if_due() is None:
-                    # Not due yet, or nothing new: look again once the interval since the last one has passed.
-                    self._sleep_until_due()
+                self.publish_if_due()
             except Exception:  # noqa: BLE001 - keep the log publishing after a transient storage error
                 log.exception("transparency log: publishing a checkpoint failed")
-                self._stop.wait(interval)
-
-    def _sleep_until_due(self) -> None:
-        with self.read_engine.connect() as conn:
-            last = latest(conn)
-            size = store.tree_size(conn)
-        if last is None or size <= last.size:
-            return
-        left_ms = last.created_ms + self.interval_ms - int(self.clock() * 1000)
-        if left_ms > 0:
-            self._stop.wait(left_ms / 1000)
-        self._wake.set()
+                self._stop.wait(max(poll, 0.5))
+                continue
+            # At most one look per poll period however often appends wake it (a batch commit every few ms).
+            self._stop.wait(poll)

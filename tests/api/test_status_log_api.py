@@ -24,10 +24,15 @@ JOBS = [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]
 
 
 @pytest.fixture
-def slow_log_client(settings: Settings) -> Iterator[TestClient]:
-    """An app whose checkpointer publishes only when the test says so (after the start-up checkpoint)."""
+def slow_log_client(settings: Settings, client: TestClient) -> Iterator[TestClient]:
+    """An app whose checkpointer publishes only when the test says so (after the start-up checkpoint).
+
+    Its checkpointer thread, which would publish a decision within PROMPT_MS, is stopped, and so is that of
+    `client`'s app on the same database (the `auth` fixture makes tokens through it)."""
+    client.app.state.tlog.checkpointer.stop()  # type: ignore[attr-defined]
     app = create_app(settings.model_copy(update={"checkpoint_interval_ms": 3_600_000}))
     with TestClient(app, base_url="http://127.0.0.1") as c:
+        c.app.state.tlog.checkpointer.stop()  # type: ignore[attr-defined]
         yield c
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -67,6 +68,49 @@ def test_publishes_when_the_tree_grew_and_the_interval_passed(engines: tuple[Eng
     with engines[1].connect() as conn:
         assert parsed == Checkpoint("ca.example/log", 3, store.root_hash(conn, 3))
         assert checkpoints.latest(conn) == made
+
+
+def test_a_decision_is_published_promptly_evidence_waits_for_the_interval(engines: tuple[Engine, Engine]) -> None:
+    clock, signer = Clock(), Signer.generate("ca.example/log")
+    cp = _checkpointer(engines, clock, signer)
+    cp.publish_if_due()
+    _append(engines[0], 3)
+    clock.t += (checkpoints.PROMPT_MS + 10) / 1000
+    assert cp.publish_if_due() is None  # only evidence: it waits for the interval
+    with engines[0].begin() as conn:
+        repository.append(conn, [("status", "c-1", canonical_body({"status": "degraded"}))],
+                          "2026-12-16T12:00:01.000000Z")
+    _append(engines[0], 2)
+    made = cp.publish_if_due()
+    assert made is not None and made.size == 6  # the decision, and everything before and after it
+    clock.t += 0.01
+    with engines[0].begin() as conn:
+        repository.append(conn, [("revocation", "c-1", canonical_body({"why": "x"}))], "2026-12-16T12:00:02.000000Z")
+    assert cp.publish_if_due() is None  # even a decision waits PROMPT_MS after the last checkpoint
+    clock.t += checkpoints.PROMPT_MS / 1000
+    again = cp.publish_if_due()
+    assert again is not None and again.size == 7
+
+
+def test_the_thread_publishes_another_process_s_decision_without_being_woken(engines: tuple[Engine, Engine],
+                                                                           url: str) -> None:
+    signer = Signer.generate("ca.example/log")
+    cp = Checkpointer(engines[0], engines[1], signer, interval_ms=3_600_000).start()
+    try:
+        other = make_engine(url)  # e.g. the worker child: its appends never call `wake` here
+        with other.begin() as conn:
+            repository.append(conn, [("status", "c-1", canonical_body({"status": "revoked"}))],
+                              "2026-12-16T12:00:00.000000Z")
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with engines[1].connect() as conn:
+                last = checkpoints.latest(conn)
+            if last is not None and last.size == 1:
+                break
+            time.sleep(0.01)
+        assert last is not None and last.size == 1
+    finally:
+        cp.stop()
 
 
 def test_the_interval_is_shared_by_processes_on_one_database(engines: tuple[Engine, Engine], url: str) -> None:
