@@ -239,8 +239,10 @@ def bench_proof(tmp: Path, rows: list[tuple[str, str, str, str]]) -> None:
 # ---------------------------------------------------------------------------------------------------- latency
 
 
-def latency_with_proofs(srv: Server, rate: int, seconds: float, probes: int) -> dict[str, float]:
-    """evidence -> signed status showing the change *with* a log proof of the entry that made it."""
+def latency_with_proofs(srv: Server, rate: int, seconds: float, probes: int, *, need_proof: bool = True
+                        ) -> dict[str, float]:
+    """evidence -> signed status showing the change *with* a log proof of the entry that made it (or, for the
+    baseline, `need_proof=False`: showing the change, proof or not)."""
     n_bg = 4
     with srv.client(srv.token("fleet")) as fleet:
         bg = [admit(fleet, mission(f"bg-{i}")) for i in range(n_bg)]
@@ -287,8 +289,8 @@ def latency_with_proofs(srv: Server, rate: int, seconds: float, probes: int) -> 
                     while True:
                         st = anon.get(f"/v1/certificates/{probe['id']}/status").json()
                         proof = st.get("log")
-                        if (st["evaluated_through"] >= head and st["status"] == want[k] and proof
-                                and proof["entry_seq"] > head):
+                        proven = proof is not None and proof["entry_seq"] > head
+                        if st["evaluated_through"] >= head and st["status"] == want[k] and (proven or not need_proof):
                             visible.append(time.perf_counter() - t_ack)
                             break
                         time.sleep(0.002)
@@ -301,15 +303,17 @@ def latency_with_proofs(srv: Server, rate: int, seconds: float, probes: int) -> 
 
 
 def bench_latency(tmp: Path, rows: list[tuple[str, str, str, str]]) -> None:
-    for interval in (500, 100):
-        srv = Server(tmp / f"lat-{interval}", env={"VERIROS_CHECKPOINT_INTERVAL_MS": str(interval)}).start()
-        try:
-            lt = latency_with_proofs(srv, 5000, 10 if QUICK else 30, 40 if QUICK else 150)
-        finally:
-            srv.stop()
-        rows.append((f"evidence -> status visible with proofs, checkpoint every {interval} ms, "
-                     f"{lt['rate']:,.0f} tuples/s ({lt['n']} changes)", f"p99 {lt['p99'] * 1000:.0f} ms",
-                     f"p50 {lt['p50'] * 1000:.0f} ms, max {lt['max'] * 1000:.0f} ms", "p99 <= 250 ms"))
+    """With proofs at the default interval, and the baseline from the same server: the change visible at all."""
+    srv = Server(tmp / "lat", env={"VERIROS_CHECKPOINT_INTERVAL_MS": "500"}).start()
+    try:
+        for need_proof in (False, True, False, True):  # interleaved: the machine's load moves
+            lt = latency_with_proofs(srv, 5000, 10 if QUICK else 30, 40 if QUICK else 150, need_proof=need_proof)
+            what = "with proofs (default interval 500 ms)" if need_proof else "baseline: the change, proof or not"
+            rows.append((f"evidence -> status visible, {what}, {lt['rate']:,.0f} tuples/s ({lt['n']} changes)",
+                         f"p99 {lt['p99'] * 1000:.0f} ms", f"p50 {lt['p50'] * 1000:.0f} ms, max {lt['max'] * 1000:.0f} ms",
+                         "p99 <= 250 ms" if need_proof else "baseline"))
+    finally:
+        srv.stop()
 
 
 def main() -> None:
