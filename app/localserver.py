@@ -13,6 +13,7 @@ from pathlib import Path
 import httpx
 
 VERIROS = str(Path(sys.executable).with_name("veriros"))
+START_TIMEOUT_S = 120.0
 
 
 def free_port() -> int:
@@ -40,7 +41,9 @@ class LocalServer:
                                       "--data-dir", str(self.data_dir), *extra],
                                      stdout=log, stderr=subprocess.STDOUT, env=self.env)
         log.close()
-        deadline = time.monotonic() + 30
+        # Generous: on this 2-core machine under a loaded CI run, importing the server alone took 43 s of wall
+        # clock (2 s of CPU); a server that fails exits, and that is reported at once.
+        deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"veriros serve exited: {self.log_path.read_text()[-3000:]}")
@@ -51,7 +54,7 @@ class LocalServer:
                 pass
             time.sleep(0.1)
         self.stop()
-        raise RuntimeError("veriros serve did not answer /healthz within 30 s")
+        raise RuntimeError(f"veriros serve did not answer /healthz within {START_TIMEOUT_S:.0f} s")
 
     def cli(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
         return subprocess.run([VERIROS, *args], capture_output=True, text=True, timeout=timeout, env=self.env)
