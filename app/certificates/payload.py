@@ -11,6 +11,7 @@ from typing import Any, Sequence
 from simplejson import RawJSON
 
 import app as app_pkg
+from app.certificates import texts
 from app.certificates.schemas import AdmissionRequest, JobIn, PropertiesIn
 from app.certs import canonical
 from app.certs.verify import CERT_FORMAT
@@ -19,7 +20,6 @@ from app.gate import pdc
 from app.gate.model import Job, JobSet
 from app.gate.repair import Hint, RepairResult
 from app.gate.service import Admitted, Rejected
-from app.jsonio import raw_number
 from app.models import Certificate
 from app.policy.rules import MIN_GAMMA
 from app.stl import check_stl
@@ -164,22 +164,6 @@ def repairs_json(r: RepairResult) -> dict[str, Any]:
             "plan": None if r.plan is None else [hint_json(h) for h in r.plan], "plan_reason": r.plan_reason}
 
 
-def schedulability_json(js: JobSet, a: pdc.Analysis) -> dict[str, Any]:
-    """The schedulability property; numbers are written straight from the scaled integers (fast at 10^5 jobs)."""
-    ids, p = js.ids, js.places
-    r, c, d = js.r, js.c, js.d
-    return {
-        "feasible": True,
-        "min_slack": raw_number(a.min_slack, p),
-        "jobs": [{"id": ids[i], "release": raw_number(r[i], p), "wcet": raw_number(c[i], p),
-                  "deadline": raw_number(d[i], p), "finish": raw_number(a.finish[i], p),
-                  "slack": raw_number(a.slack[i], p), "wcet_margin": raw_number(a.wcet_margin[i], p)}
-                 for i in range(len(ids))],
-        "schedule": [{"job": ids[x.job], "start": raw_number(x.start, p), "end": raw_number(x.end, p)}
-                     for x in a.schedule],
-    }
-
-
 def rejection_json(d: Rejected) -> dict[str, Any]:
     js = d.jobset
     body: dict[str, Any] = {
@@ -204,14 +188,19 @@ def build_payload(req: AdmissionRequest, decision: Admitted, *, cert_id: str, ca
                   supersedes: str | None = None) -> dict[str, Any]:
     js = decision.jobset
     iat = int(now.replace(tzinfo=timezone.utc).timestamp())
-    pta_hash = canonical.pta_hash(req.pta if req.pta is not None else canonical.derive_pta(js.jobs, properties))
+    # ids and numbers formatted once for the three documents that list every job (app/certificates/texts.py)
+    job_texts = texts.JobTexts.of(js)
+    jobset = texts.jobset_canonical(job_texts)
+    pta_hash = (canonical.pta_hash(req.pta) if req.pta is not None else
+                "sha256:" + texts.sha256_hex(texts.derived_pta_canonical(job_texts, jobset, properties)))
     payload: dict[str, Any] = {
         "iss": ca_name, "sub": req.robot_id, "jti": cert_id, "iat": iat, "exp": iat + req.validity_s,
         "format": CERT_FORMAT,
         "mission_id": req.mission_id,
         "pta": {"hash": pta_hash},
-        "properties": {"schedulability": schedulability_json(js, decision.analysis), **properties},
-        "bindings": {"config_sha256": req.bindings.config_sha256, "jobset_sha256": canonical.jobset_sha256(js.jobs),
+        "properties": {"schedulability": RawJSON(texts.schedulability_text(js, decision.analysis, job_texts)),
+                       **properties},
+        "bindings": {"config_sha256": req.bindings.config_sha256, "jobset_sha256": texts.sha256_hex(jobset),
                      "event_map": dict(req.bindings.event_map)},
         "policy": policy,
         "provenance": {"tool": "veriros", "version": app_pkg.__version__, "solver": decision.smt.solver,
