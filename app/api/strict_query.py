@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from fastapi import Request
 from sqlmodel import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.errors import InvalidInput
 
@@ -43,8 +44,13 @@ def _route_query(route: object) -> _RouteQuery:
     return found
 
 
-def reject_unknown_query(request: Request) -> None:
-    """Refuse any query parameter the matched route does not declare (after authenticating, where needed)."""
+async def reject_unknown_query(request: Request) -> None:
+    """Refuse any query parameter the matched route does not declare (after authenticating, where needed).
+
+    Async, so the usual request (no unknown parameter) is not handed to the thread pool and back: on the
+    event-loop routes (signed status) that hop cost more than the route itself. Only a refusal that must
+    authenticate first reads the database, and it does so in the thread pool.
+    """
     # Only the JSON API under /v1: the dashboard's pages read their own query strings (filters, `next`).
     if not request.query_params or not request.url.path.startswith("/v1/"):
         return
@@ -59,7 +65,10 @@ def reject_unknown_query(request: Request) -> None:
         from app.api.deps import bearer
         from app.auth import authenticate
 
-        with Session(request.app.state.read_engine) as s:
-            request.state.principal = authenticate(s, bearer(request))
+        def principal() -> object:
+            with Session(request.app.state.read_engine) as s:
+                return authenticate(s, bearer(request))
+
+        request.state.principal = await run_in_threadpool(principal)
     allowed = ", ".join(sorted(rq.names)) or "none"
     raise InvalidInput(f"unknown query parameter {unknown[0]!r} (allowed: {allowed})", field=unknown[0])

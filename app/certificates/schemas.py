@@ -16,8 +16,30 @@ from app.jsonio import MAX_DEPTH, depth_ok
 from app.numbers import NumberError, to_decimal
 from app.policy.rules import MAX_VALIDITY_S
 
+_INT_LIMIT = 10**12
+
+
+def _plainly_valid(v: Decimal) -> bool:
+    """True when `v`'s own text shows it within every SPEC §1 limit (plain notation, below 10^12, at most 18
+    significant digits and 40 decimal places): the common case, decided without normalizing. False means
+    "not shown here", and the full check decides (and names the failure)."""
+    text = str(v)
+    whole, _, frac = (text[1:] if text[:1] == "-" else text).partition(".")
+    if not whole.isdigit() or (frac and not frac.isdigit()):
+        return False                      # exponent, NaN, Infinity
+    frac = frac.rstrip("0")
+    # below 10^12 iff the integer part has at most 12 digits; normalizing strips trailing zeros (of the
+    # fraction, or of the integer part when there is no fraction left) and leading zeros
+    return (len(whole.lstrip("0")) <= 12 and len(frac) <= 40
+            and len((whole + frac).strip("0")) <= 18)
+
 
 def _exact(v: Any) -> Decimal:
+    # 300 000 numbers in a 100 000-job mission: the usual shapes skip the general check's normalizations
+    if type(v) is int and -_INT_LIMIT < v < _INT_LIMIT:
+        return Decimal(v)
+    if type(v) is Decimal and _plainly_valid(v):
+        return v
     if isinstance(v, str):
         raise ValueError("must be a JSON number, not a string")
     try:

@@ -331,6 +331,9 @@ class Lifecycle:
         read both once more (and sign without a proof if it changed again: the next request gets one)."""
         if self.log_proofs is None:
             return self.status_documents.document(view)
+        recent = self.status_documents.recent_with_proof(view)
+        if recent is not None:
+            return recent
         for attempt in range(2):
             consistent, log = self.log_proofs.status_log(view.certificate_id, view.status, view.reason,
                                                          view.property_id)

@@ -29,6 +29,21 @@ class StatusDocuments:
         self.ttl_s = ttl_s
         self.clock = clock
         self._cache = LRU(size)
+        self._latest = LRU(size)       # view -> the last document signed for it, whatever its log proof
+
+    def recent_with_proof(self, view: StatusView) -> dict[str, Any] | None:
+        """The document last signed for `view`, if it carries a log proof and is younger than STATUS_CACHE_S.
+
+        Lets a status query skip looking up the proof while the document is fresh: the same view (status,
+        reason, property, `since`, `evaluated_through`) has the same ledger entry behind it, so the proof is
+        still that entry's, against a checkpoint at most STATUS_CACHE_S older than the newest. A document
+        without a proof is not reused this way: the proof is served as soon as a checkpoint covers the entry.
+        """
+        cached = self._latest.get(view)
+        if cached is not None and cached[1]["log"] is not None and self.clock.monotonic() - cached[0] < STATUS_CACHE_S:
+            doc: dict[str, Any] = cached[1]
+            return doc
+        return None
 
     def document(self, view: StatusView, log: dict[str, Any] | None = None) -> dict[str, Any]:
         """The signed document for `view` (a cached copy while it is younger than STATUS_CACHE_S).
@@ -43,6 +58,7 @@ class StatusDocuments:
             return doc
         doc = status_document(view, self.keystore, self.ttl_s, self.clock.now(), log=log)
         self._cache.put(key, (mono, doc))
+        self._latest.put(view, (mono, doc))
         return doc
 
 
