@@ -10,6 +10,7 @@ Usage: python bench/bench_status.py [--quick]
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,21 @@ from app.localserver import LocalServer  # noqa: E402
 from bench.bench_ingest import admit, mission, query_rate  # noqa: E402
 
 QUICK = "--quick" in sys.argv
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def server_cpu(srv: LocalServer) -> float:
+    """CPU seconds the server process has used so far (user + system), from /proc."""
+    assert srv.proc is not None
+    fields = Path(f"/proc/{srv.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK
+
+
+def rate_and_cpu(srv: LocalServer, paths: list[str], seconds: float) -> tuple[float, float]:
+    """(requests per second, server CPU microseconds per request): the second holds up on a loaded machine."""
+    before = server_cpu(srv)
+    rate = query_rate(srv, paths, 8, seconds)
+    return rate, (server_cpu(srv) - before) / (rate * seconds) * 1e6
 THREADPOOL_PATH = "/bench/status-threadpool/{cert_id}"
 
 
@@ -95,21 +111,26 @@ def main() -> None:
                                             "oflag=dsync"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                     time.sleep(1.0)
                 try:
-                    hz = query_rate(srv, ["/healthz"], 8, secs)
+                    hz, hz_us = rate_and_cpu(srv, ["/healthz"], secs)
                     # Alternated, so that load from outside the bench falls on both paths alike.
-                    on_loop = pool = 0.0
+                    on_loop = pool = loop_us = pool_us = 0.0
                     for _ in range(3):
-                        on_loop += query_rate(srv, loop_paths, 8, secs / 3) / 3
-                        pool += query_rate(srv, pool_paths, 8, secs / 3) / 3
+                        rate, us = rate_and_cpu(srv, loop_paths, secs / 3)
+                        on_loop, loop_us = on_loop + rate / 3, loop_us + us / 3
+                        rate, us = rate_and_cpu(srv, pool_paths, secs / 3)
+                        pool, pool_us = pool + rate / 3, pool_us + us / 3
                 finally:
                     if hog is not None:
                         hog.kill()
                         hog.wait()
-                rows.append((f"GET /healthz, 8 threads, {disk}", f"{hz:,.0f} req/s", "baseline"))
+                rows.append((f"GET /healthz, 8 threads, {disk}", f"{hz:,.0f} req/s",
+                             f"baseline; server CPU {hz_us:,.0f} us/req"))
                 rows.append((f"signed status on the event loop, {disk}", f"{on_loop:,.0f} req/s",
-                             f"{on_loop / hz:.2f}x /healthz; target >= 3,000 req/s"))
+                             f"{on_loop / hz:.2f}x /healthz; server CPU {loop_us:,.0f} us/req;"
+                             " target >= 3,000 req/s"))
                 rows.append((f"signed status in the thread pool, {disk}", f"{pool:,.0f} req/s",
-                             f"{pool / hz:.2f}x /healthz; event loop {on_loop / pool:.2f}x this"))
+                             f"{pool / hz:.2f}x /healthz; server CPU {pool_us:,.0f} us/req;"
+                             f" event loop {on_loop / pool:.2f}x this"))
         finally:
             srv.stop()
     width = max(len(r[0]) for r in rows)
