@@ -8,8 +8,11 @@ processes (`VERIROS_GATE_WORKERS=2`, the default) and, as the baseline, with the
 the other inside the API process (`VERIROS_GATE_WORKERS=0`). The direct algorithm alone (pdc.analyse in
 this process) is printed beside each shape as a second baseline.
 
-Usage: python bench/bench_admission.py [--quick]   (--quick: 10 000 instead of 100 000 jobs), or
-python -m bench bench_admission
+Each large admission also prints the CPU the server spent on it: the API process, and its Z3 worker
+processes (read from /proc), which hold up better than round trips on a loaded machine.
+
+Usage: python bench/bench_admission.py [--quick] [--one-shape]   (--quick: 10 000 instead of 100 000 jobs;
+--one-shape: many busy periods only), or python -m bench bench_admission
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from app.gate import pdc  # noqa: E402
 from app.gate.model import Job, JobSet  # noqa: E402
 from app.localserver import LocalServer as Server  # noqa: E402
 from bench.jobsets import common_deadline, feasible_jobs, one_busy_period, unsplittable  # noqa: E402
+from bench.proc_cpu import descendants_cpu, process_cpu  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 BIG = 10_000 if QUICK else 100_000
@@ -83,15 +87,22 @@ def run(workers: int, sets: dict[str, list[dict[str, Any]]]) -> None:
                       " (target p50 <= 15 ms)")
                 dt, body = admit(c, feasible_jobs(1000))
                 print(f"1 000 jobs: {describe(dt, body)} (target <= 1 s, exact)")
+                assert srv.proc is not None
+                pid = srv.proc.pid
                 for name, jobs in sets.items():
+                    api, z3 = process_cpu(pid), descendants_cpu(pid)
                     dt, body = admit(c, jobs)
-                    print(f"{len(jobs)} jobs, {name}: {describe(dt, body)} (target <= 5 s, exact)", flush=True)
+                    api, z3 = process_cpu(pid) - api, descendants_cpu(pid) - z3
+                    print(f"{len(jobs)} jobs, {name}: {describe(dt, body)}; CPU: API process {api:.2f} s, Z3 worker"
+                          f" processes {z3:.2f} s (target <= 5 s, exact)", flush=True)
         finally:
             srv.stop()
 
 
 def main() -> None:
     sets = {name: make(BIG) for name, make in SHAPES}
+    if "--one-shape" in sys.argv:  # the first shape only (many busy periods): a quicker before/after
+        sets = dict(list(sets.items())[:1])
     for name, jobs in sets.items():
         print(f"direct algorithm alone (pdc.analyse), {len(jobs)} jobs, {name}: {direct_alone(jobs):.2f} s")
     run(2, sets)

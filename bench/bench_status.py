@@ -10,7 +10,6 @@ Usage: python bench/bench_status.py [--quick]
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import tempfile
@@ -26,16 +25,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.localserver import LocalServer  # noqa: E402
 from bench.bench_ingest import admit, mission, query_rate  # noqa: E402
+from bench.proc_cpu import process_cpu  # noqa: E402
 
 QUICK = "--quick" in sys.argv
-_TICK = os.sysconf("SC_CLK_TCK")
 
 
 def server_cpu(srv: LocalServer) -> float:
-    """CPU seconds the server process has used so far (user + system), from /proc."""
+    """CPU seconds the server process has used so far (user + system)."""
     assert srv.proc is not None
-    fields = Path(f"/proc/{srv.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _TICK
+    return process_cpu(srv.proc.pid)
 
 
 def rate_and_cpu(srv: LocalServer, paths: list[str], seconds: float) -> tuple[float, float]:
