@@ -322,6 +322,10 @@ class Lifecycle:
         """The certificate's signed status document (SPEC §7), with the log proof of its entry (§13)."""
         return self._signed(self.ledger.status(cert_id), lambda: self.ledger.status(cert_id))
 
+    def signed_status_json(self, cert_id: str) -> bytes:
+        """`signed_status` as JSON bytes (encoded once per signed document)."""
+        return self.status_documents.encoded(self.signed_status(cert_id))
+
     def _view_after_commit(self, cert_id: str) -> StatusView:
         with self.read_engine.connect() as conn:
             return read_status(conn, cert_id, self.clock.now())

@@ -10,6 +10,7 @@ from typing import Any
 
 from sqlalchemy.engine import Connection, Engine
 
+from app import jsonio
 from app.certs import jws
 from app.certs.jws import SigningKeySource
 from app.clock import SYSTEM, Clock
@@ -30,6 +31,17 @@ class StatusDocuments:
         self.clock = clock
         self._cache = LRU(size)
         self._latest = LRU(size)       # view -> the last document signed for it, whatever its log proof
+        self._encoded = LRU(size)      # id(document) -> (document, its JSON bytes)
+
+    def encoded(self, doc: dict[str, Any]) -> bytes:
+        """`jsonio.dumps_bytes(doc)`, encoded once per document (a fresh one is answered many times a second)."""
+        got = self._encoded.get(id(doc))
+        if got is not None and got[0] is doc:   # the entry keeps `doc` alive, so its id is not reused meanwhile
+            data: bytes = got[1]
+            return data
+        data = jsonio.dumps_bytes(doc)
+        self._encoded.put(id(doc), (doc, data))
+        return data
 
     def recent_with_proof(self, view: StatusView) -> dict[str, Any] | None:
         """The document last signed for `view`, if it carries a log proof and is younger than STATUS_CACHE_S.
@@ -40,7 +52,8 @@ class StatusDocuments:
         without a proof is not reused this way: the proof is served as soon as a checkpoint covers the entry.
         """
         cached = self._latest.get(view)
-        if cached is not None and cached[1]["log"] is not None and self.clock.monotonic() - cached[0] < STATUS_CACHE_S:
+        if (cached is not None and cached[1]["log"] is not None
+                and self.clock.monotonic() - cached[0] < STATUS_CACHE_S):
             doc: dict[str, Any] = cached[1]
             return doc
         return None

@@ -81,8 +81,8 @@ async def get_status(cert_id: str, request: Request) -> Response:
     Served on the event loop from one long-lived read connection (see `app.ledger.status.StatusReader`).
     """
     lifecycle: Lifecycle = request.app.state.lifecycle
-    doc = lifecycle.signed_status(cert_id)
-    return JSONResponse(doc, headers={"Cache-Control": "no-cache"})
+    return Response(lifecycle.signed_status_json(cert_id), media_type="application/json",
+                    headers={"Cache-Control": "no-cache"})
 
 
 @router.get("/v1/revocations", response_model=RevocationListOut, responses=ERRORS)

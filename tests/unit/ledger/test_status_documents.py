@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from app import jsonio
 from app.certs import KeyStore
 from app.ledger.documents import STATUS_CACHE_S, StatusDocuments
 from app.ledger.models import StatusView
@@ -59,3 +60,13 @@ def test_no_reuse_without_a_proof_or_for_another_view(docs: tuple[StatusDocument
     later = StatusView("cert_1", "valid", None, None, VIEW.since, 8)   # the policy moved on
     revoked = StatusView("cert_1", "revoked", "manual", None, "2026-12-16T11:30:00.000000Z", 9)
     assert d.recent_with_proof(later) is None and d.recent_with_proof(revoked) is None
+
+
+def test_a_document_is_encoded_once_and_as_jsonio_writes_it(docs: tuple[StatusDocuments, ManualClock]) -> None:
+    d, _ = docs
+    doc = d.document(VIEW, LOG)
+    data = d.encoded(doc)
+    assert data == jsonio.dumps_bytes(doc)
+    assert d.encoded(doc) is data
+    other = d.document(StatusView("cert_2", "valid", None, None, VIEW.since, 7), None)
+    assert jsonio.loads(d.encoded(other))["certificate_id"] == "cert_2"
