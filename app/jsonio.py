@@ -10,7 +10,7 @@ import simplejson
 from simplejson import RawJSON
 
 from app.errors import InvalidInput
-from app.numbers import canonical_text, scaled_text
+from app.numbers import canonical_text
 
 MAX_DEPTH = 64
 
@@ -99,11 +99,6 @@ def _encode_default(o: Any) -> Any:
     if isinstance(o, Decimal):
         return RawJSON(canonical_text(o))
     raise TypeError(f"cannot write a value of type {type(o).__name__} as JSON")
-
-
-def raw_number(v: int, places: int) -> RawJSON:
-    """A scaled integer as a JSON number in canonical decimal text, without going through Decimal."""
-    return RawJSON(scaled_text(v, places))
 
 
 def dumps(obj: Any) -> str:
