@@ -322,6 +322,10 @@ class Lifecycle:
         """The certificate's signed status document (SPEC §7), with the log proof of its entry (§13)."""
         return self._signed(self.ledger.status(cert_id), lambda: self.ledger.status(cert_id))
 
+    def signed_status_json(self, cert_id: str) -> bytes:
+        """`signed_status` as JSON bytes (encoded once per signed document)."""
+        return self.status_documents.encoded(self.signed_status(cert_id))
+
     def _view_after_commit(self, cert_id: str) -> StatusView:
         with self.read_engine.connect() as conn:
             return read_status(conn, cert_id, self.clock.now())
@@ -331,6 +335,9 @@ class Lifecycle:
         read both once more (and sign without a proof if it changed again: the next request gets one)."""
         if self.log_proofs is None:
             return self.status_documents.document(view)
+        recent = self.status_documents.recent_with_proof(view)
+        if recent is not None:
+            return recent
         for attempt in range(2):
             consistent, log = self.log_proofs.status_log(view.certificate_id, view.status, view.reason,
                                                          view.property_id)
