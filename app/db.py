@@ -47,6 +47,7 @@ PG_WRITE_LOCK = 0x76524F53
 # PostgreSQL connections are a shared, bounded resource (max_connections, 100 by default): a process keeps a
 # few open and opens more only under concurrency; a connection never waits longer than this for the server.
 PG_POOL_SIZE, PG_MAX_OVERFLOW, PG_CONNECT_TIMEOUT_S = 5, 35, 5
+PG_SOCKET_TIMEOUT_MS, PG_STATEMENT_TIMEOUT_MS, PG_IDLE_IN_TRANSACTION_MS = 15_000, 60_000, 15_000
 
 log = logging.getLogger("veriros.db")
 
@@ -159,8 +160,19 @@ def _postgresql_engine(url: str, begin: str, lock_wait_s: float) -> Engine:
         url, pool_pre_ping=True, pool_size=PG_POOL_SIZE, max_overflow=PG_MAX_OVERFLOW,
         pool_timeout=lock_wait_s,
         isolation_level="READ COMMITTED" if begin == "IMMEDIATE" else "REPEATABLE READ",
-        connect_args={"connect_timeout": PG_CONNECT_TIMEOUT_S, "options": f"-c lock_timeout={lock_ms} -c timezone=UTC",
-                      "application_name": "veriros"})
+        connect_args={"connect_timeout": PG_CONNECT_TIMEOUT_S, "application_name": "veriros",
+                      # A frozen server or a partition must end in an error (503), not a call blocked for the
+                      # kernel's TCP timeouts (minutes to hours): keepalives find a dead peer, tcp_user_timeout
+                      # bounds unacknowledged sends, statement_timeout any statement.
+                      "keepalives": 1, "keepalives_idle": 10, "keepalives_interval": 5, "keepalives_count": 3,
+                      "tcp_user_timeout": PG_SOCKET_TIMEOUT_MS,
+                      "options": f"-c lock_timeout={lock_ms} -c timezone=UTC "
+                                 f"-c statement_timeout={PG_STATEMENT_TIMEOUT_MS}" + (
+                                     # A writer that hangs inside its transaction (stopped, partitioned) would
+                                     # hold the fleet-wide write lock until the server noticed; this ends it.
+                                     # Not on readers: a slow client's streamed export idles in its snapshot.
+                                     f" -c idle_in_transaction_session_timeout={PG_IDLE_IN_TRANSACTION_MS}"
+                                     if begin == "IMMEDIATE" else "")})
     if begin == "IMMEDIATE":
         gate = _WriteGate()
 
@@ -168,6 +180,37 @@ def _postgresql_engine(url: str, begin: str, lock_wait_s: float) -> Engine:
         def _begin(conn: Any) -> None:
             _gated(gate, conn, f"SELECT pg_advisory_xact_lock({PG_WRITE_LOCK})")
     return engine
+
+
+# SQLSTATEs that mean "the database cannot serve us right now", not "this request is wrong": connection
+# exceptions (08), operator intervention (57P: shutdown, crash, cancelled), insufficient resources (53: too many
+# connections, disk full), a read-only transaction (25006: writing to a standby after a failover), a lock not
+# available (55P03) and an idle-in-transaction timeout (25P03).
+_UNAVAILABLE_SQLSTATE = ("08", "57P", "53", "25006", "55P03", "25P03")
+
+
+def storage_unavailable(exc: BaseException) -> StorageUnavailable | None:
+    """The 503 that a database failure `exc` means, or None when it is not one (a bug: the caller's 500).
+
+    Always a fresh exception (one instance must not be raised in several threads), its message the driver's
+    first line without parameters or paths of ours."""
+    import sqlite3
+
+    from sqlalchemy import exc as sa_exc
+
+    if isinstance(exc, StorageUnavailable):
+        return StorageUnavailable(exc.message)
+    if isinstance(exc, sa_exc.TimeoutError):
+        return StorageUnavailable("storage unavailable: no database connection was free in time")
+    orig = getattr(exc, "orig", None) or exc
+    sqlstate = str(getattr(orig, "sqlstate", "") or "")
+    if not (isinstance(exc, (sa_exc.OperationalError, sa_exc.InterfaceError, sa_exc.PendingRollbackError,
+                             sqlite3.OperationalError))
+            or (isinstance(exc, sa_exc.DBAPIError) and exc.connection_invalidated)
+            or sqlstate.startswith(_UNAVAILABLE_SQLSTATE)):
+        return None
+    text = str(orig).strip()
+    return StorageUnavailable(f"storage unavailable: {text.splitlines()[0] if text else type(orig).__name__}")
 
 
 # ---------------------------------------------------------------------------------------------------- SQL

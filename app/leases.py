@@ -106,8 +106,10 @@ def lease_row(conn: Connection) -> tuple[str | None, float, str | None]:
 def take_over(conn: Connection, holder: str, previous: tuple[str | None, float, str | None], until: float,
               heartbeat: str) -> bool:
     """Replace `previous` (exactly as read) with `holder`; False if the row changed meanwhile."""
+    # A null-safe equals: `IS` on SQLite (`IS NOT DISTINCT FROM` needs SQLite 3.39, newer than Ubuntu 22.04's).
+    same = "IS" if conn.dialect.name == "sqlite" else "IS NOT DISTINCT FROM"
     cur = run(conn,
         "UPDATE policy_worker SET holder = ?, lease_until = ?, heartbeat_at = ? "
-        "WHERE id = 1 AND holder IS NOT DISTINCT FROM ? AND lease_until = ? AND heartbeat_at IS NOT DISTINCT FROM ?",
+        f"WHERE id = 1 AND holder {same} ? AND lease_until = ? AND heartbeat_at {same} ?",
         (holder, until, heartbeat, previous[0], previous[1], previous[2]))
     return bool(cur.rowcount == 1)

@@ -6,6 +6,7 @@ traceback) and the application's lifespan runs them again (idempotent), so an em
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 from sqlalchemy.engine import Engine
@@ -16,6 +17,8 @@ from app.clock import STEADY
 from app.config import Settings
 from app.db import make_engine, run, upgrade
 from app.ledger.hashing import parse_recorded_at
+
+log = logging.getLogger("veriros.startup")
 
 
 @dataclass
@@ -44,8 +47,18 @@ def prepare(settings: Settings, *, accept_rollback: bool = False) -> Prepared:
         head = highwater.check(settings.data_dir, keystore, engine, accept_rollback=accept_rollback)
         with engine.connect() as conn:
             row = run(conn, "SELECT recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1").fetchone()
-        if row is not None:  # a clock stepped back across a restart does not take the CA back in time
-            STEADY.floor(parse_recorded_at(row[0]))
+            if row is not None:  # a clock stepped back across a restart does not take the CA back in time
+                STEADY.floor(parse_recorded_at(row[0]))
+            if conn.dialect.name == "postgresql":
+                _warn_if_not_durable(str(run(conn, "SHOW synchronous_commit").scalar()))
     finally:
         engine.dispose()
     return Prepared(keystore, head)
+
+
+def _warn_if_not_durable(synchronous_commit: str) -> None:
+    """A 202 promises the evidence is durable; with `synchronous_commit = off` a server crash loses the last
+    commits. Not refused (an operator may accept that for a test fleet), but said at every start."""
+    if synchronous_commit == "off":
+        log.warning("PostgreSQL synchronous_commit is off: a crash of the database server can lose evidence "
+                    "and decisions the CA already acknowledged; set it to on (the default) for a real fleet")

@@ -8,13 +8,14 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
 from app import errors
 from app.api.responses import JSONResponse
 from app.certs.keys import KeyStoreError
+from app.db import storage_unavailable
 from app.extract import ExtractError
 from app.transparency.logkey import LogKeyError
 from app.transparency.monitor import MonitorError
@@ -129,15 +130,22 @@ def install(app: FastAPI) -> None:
                 415: "unsupported_media_type"}.get(exc.status_code, "http_error")
         return error_response(exc.status_code, code, str(exc.detail), headers=getattr(exc, "headers", None))
 
-    @app.exception_handler(OperationalError)
-    async def _storage(_req: Request, exc: OperationalError) -> Response:
-        # Disk full, read-only database, lock timeout: the data already stored is intact; say so, not 500.
-        log.error("storage unavailable: %s", exc.orig)
-        return error_response(503, "storage_unavailable", f"storage unavailable: {exc.orig}",
-                              headers={"Retry-After": "5"})
+    @app.exception_handler(SQLAlchemyError)
+    async def _storage(_req: Request, exc: SQLAlchemyError) -> Response:
+        # Disk full, read-only database, lock timeout, lost connection, no pooled connection: the data already
+        # stored is intact; say so, not 500. Any other database error is a bug (500 with an error id).
+        unavailable = storage_unavailable(exc)
+        if unavailable is None:
+            return _internal(exc)
+        log.error("%s", unavailable.message)
+        return error_response(503, "storage_unavailable", unavailable.message, headers={"Retry-After": "5"})
 
     @app.exception_handler(Exception)
     async def _unexpected(_req: Request, exc: Exception) -> Response:
-        error_id = uuid.uuid4().hex
-        log.exception("unexpected error (error id %s)", error_id)
-        return error_response(500, "internal_error", "internal error; see the server log", error_id=error_id)
+        return _internal(exc)
+
+
+def _internal(exc: BaseException) -> Response:
+    error_id = uuid.uuid4().hex
+    log.error("unexpected error (error id %s)", error_id, exc_info=exc)
+    return error_response(500, "internal_error", "internal error; see the server log", error_id=error_id)

@@ -100,3 +100,63 @@ def test_downgrade_to_base_removes_everything_and_upgrade_restores_it(url: str) 
         engine.dispose()
     upgrade(url)
     assert current_revision(url) == head_revision()
+
+
+def test_database_failures_are_storage_unavailable_and_bugs_are_not() -> None:
+    import sqlite3
+
+    import psycopg.errors
+    from sqlalchemy import exc as sa_exc
+
+    from app.db import WriteLockBusy, storage_unavailable
+
+    def wrapped(orig: Exception, cls: type[sa_exc.DBAPIError] = sa_exc.InternalError) -> sa_exc.DBAPIError:
+        return cls("UPDATE internal_statement SET x = 1", (), orig)
+
+    unavailable = [
+        WriteLockBusy("the database is busy"),          # raised inside the group committer's transaction
+        sa_exc.TimeoutError("QueuePool limit reached"),  # no pooled connection in time
+        wrapped(sqlite3.OperationalError("database is locked"), sa_exc.OperationalError),
+        # psycopg classes these as InternalError, not OperationalError; they mean "not now", not "bug"
+        wrapped(psycopg.errors.ReadOnlySqlTransaction("cannot execute INSERT in a read-only transaction")),
+        wrapped(psycopg.errors.IdleInTransactionSessionTimeout("terminating connection due to idle timeout")),
+        wrapped(psycopg.errors.AdminShutdown("terminating connection due to administrator command")),
+        wrapped(psycopg.errors.LockNotAvailable("canceling statement due to lock timeout")),
+    ]
+    for exc in unavailable:
+        got = storage_unavailable(exc)
+        assert got is not None and got.code == "storage_unavailable", exc
+        assert got is not exc and "internal_statement" not in got.message
+    assert storage_unavailable(wrapped(psycopg.errors.UndefinedColumn("no such column"), sa_exc.ProgrammingError)) \
+        is None
+    assert storage_unavailable(ValueError("a bug")) is None
+
+
+def test_a_database_failure_in_a_request_is_503_and_a_database_bug_500(client: Any, monkeypatch: Any) -> None:
+    from sqlalchemy import exc as sa_exc
+
+    from app.ledger.status import StatusReader
+
+    def failing(exc: Exception) -> Any:
+        def view(self: Any, cert_id: str) -> Any:
+            raise exc
+        return view
+
+    monkeypatch.setattr(StatusReader, "view", failing(sa_exc.TimeoutError("QueuePool limit of size 5 reached")))
+    r = client.get("/v1/certificates/cert_x/status")
+    assert r.status_code == 503 and r.json()["error"]["code"] == "storage_unavailable"
+    assert r.headers["Retry-After"] == "5"
+    monkeypatch.setattr(StatusReader, "view", failing(sa_exc.ProgrammingError("SELECT", (), Exception("bad"))))
+    r = client.get("/v1/certificates/cert_x/status")
+    assert r.status_code == 500 and r.json()["error"]["code"] == "internal_error" and "SELECT" not in r.text
+
+
+def test_start_up_warns_when_postgresql_may_lose_acknowledged_commits(settings: Settings, db_backend: str,
+                                                                      caplog: pytest.LogCaptureFixture) -> None:
+    from app.startup import prepare
+
+    with caplog.at_level("WARNING", logger="veriros.startup"):
+        prepare(settings)
+    warned = any("synchronous_commit is off" in r.getMessage() for r in caplog.records)
+    # the test databases run with synchronous_commit = off (tests/pg.py); SQLite runs synchronous=FULL
+    assert warned == (db_backend == "postgresql")
