@@ -48,7 +48,7 @@ NO_TREE_SERVE = """
 import sys
 import app.transparency.store as store
 import app.transparency.service as service
-store.append_entries = lambda conn, entries: None
+store.append_entries = lambda conn, entries, prev_hash: None
 service.TransparencyLog.start = lambda self, *args: self
 from app.cli import main
 sys.exit(main(sys.argv[1:]))
@@ -86,7 +86,7 @@ def service_ingest(tmp: Path, batches: int, with_tree: bool) -> float:
     if with_tree:
         tlog = TransparencyLog.from_settings(settings, w, r).start(ledger.on_append)
     else:
-        store.append_entries = lambda conn, entries: None  # type: ignore[assignment]
+        store.append_entries = lambda conn, entries, prev_hash: None  # type: ignore[assignment]
     try:
         t0 = time.perf_counter()
         for p in payloads:

@@ -43,6 +43,7 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         return []
     last = _rows(conn, "SELECT seq, hash, recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1")
     prev_seq, prev_hash = (last[0][0], last[0][1]) if last else (0, GENESIS_HEX)
+    head_hash = prev_hash
     if last and last[0][2] > recorded_at:
         # recorded_at never goes backwards along the chain (a clock stepped back, another process's clock):
         # the fixed-width RFC 3339 text compares in time order.
@@ -56,7 +57,7 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         prev_seq, prev_hash = e.seq, e.hash
     run(conn, "INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
                          "VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
-    tlog_store.append_entries(conn, entries)  # the Merkle tree follows the ledger in the same transaction
+    tlog_store.append_entries(conn, entries, head_hash)  # the Merkle tree follows in the same transaction
     return entries
 
 

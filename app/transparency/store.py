@@ -61,8 +61,11 @@ def leaf_data(seq: int, kind: str, certificate_id: str | None, body_text: str, r
     return entry_bytes(seq, kind, certificate_id, body_text, recorded_at)
 
 
-def append_entries(conn: Connection, entries: Sequence[LedgerEntry]) -> None:
+def append_entries(conn: Connection, entries: Sequence[LedgerEntry], prev_hash: str) -> None:
     """Add just-inserted ledger entries to the tree, in the same transaction (the caller holds the write lock).
+
+    `prev_hash` is the chain hash of the entry before the first (the head they extend): the edge cache is used
+    only for the tree of exactly that head.
 
     A tree behind the ledger (a database from before migration 0003) is caught up first.
     """
@@ -71,14 +74,14 @@ def append_entries(conn: Connection, entries: Sequence[LedgerEntry]) -> None:
     first_index = entries[0].seq - 1
     hashes = [merkle.leaf_hash(entry_bytes(e.seq, e.kind, e.certificate_id, e.body_text, e.recorded_at))
               for e in entries]
-    edge = _EDGES.get(conn, first_index)
+    edge = _EDGES.get(conn, first_index, prev_hash)
     if edge is None:
         size = tree_size(conn)
         if size < first_index:
             size = catch_up(conn, first_index)
         if size != first_index:
             raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
-    append_leaf_hashes(conn, first_index, hashes, edge=edge)
+    append_leaf_hashes(conn, first_index, hashes, edge=edge, head=entries[-1].hash)
     note_certificate_entries(conn, [(e.seq, e.kind, e.certificate_id) for e in entries])
 
 
@@ -136,10 +139,12 @@ def _load_edge(conn: Connection, size: int) -> Edge:
     return edge
 
 
-def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, edge: Edge | None = None) -> int:
+def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, edge: Edge | None = None,
+                       head: str | None = None) -> int:
     """Extend a tree of `size` leaves by these leaf hashes: update the rightmost tile of each level; new size.
 
     `edge` is the rightmost tile of each level if the caller knows it (the per-process cache); else it is read.
+    `head`, the chain hash of the last entry appended, lets the new edge be cached for the next append.
     """
     if not hashes:
         return size
@@ -165,7 +170,8 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, 
         level += 1
     run(conn, _UPSERT, [(lv, i, b) for (lv, i), b in sorted(dirty.items())])
     new_size = size + len(hashes)
-    _EDGES.stage(conn, new_size, tiles)
+    if head is not None:
+        _EDGES.stage(conn, new_size, head, tiles)
     return new_size
 
 
@@ -174,19 +180,21 @@ class _EdgeCache:
 
     It spares each append the reads of those tiles. It is staged in the transaction and published only when
     that transaction commits (SQLAlchemy's commit event), so a rolled-back append never leaves a wrong edge;
-    it is used only when the ledger's size before an append equals its size, so appends by other processes
-    make it miss rather than lie.
+    it is used only when the ledger's head before an append is the entry it was cached for (size and chain hash),
+    so appends by other processes make it miss rather than lie — even after a commit that failed once SQLAlchemy's
+    commit event had fired (the event comes before the database's COMMIT): other processes' entries at those
+    seqs have other chain hashes.
     """
 
     def __init__(self) -> None:
-        self._d: dict[str, tuple[int, Edge]] = {}
+        self._d: dict[str, tuple[int, str, Edge]] = {}
         self._lock = threading.Lock()
         self._engines: weakref.WeakSet[Any] = weakref.WeakSet()
 
-    def get(self, conn: Connection, size: int) -> Edge | None:
+    def get(self, conn: Connection, size: int, head: str) -> Edge | None:
         with self._lock:
             got = self._d.get(str(conn.engine.url))
-        return got[1] if got is not None and got[0] == size else None
+        return got[2] if got is not None and got[0] == size and got[1] == head else None
 
     def watch(self, engine: Any) -> None:
         """Follow `engine`'s transactions, before it is shared between threads: SQLAlchemy's listener lists
@@ -199,11 +207,11 @@ class _EdgeCache:
                 event.listen(engine, "commit", self._committed)
                 event.listen(engine, "rollback", self._rolled_back)
 
-    def stage(self, conn: Connection, size: int, edge: Edge) -> None:
+    def stage(self, conn: Connection, size: int, head: str, edge: Edge) -> None:
         with self._lock:
             watched = conn.engine in self._engines
         if watched:  # an engine nobody watches just goes without the cache (its appends read the edge tiles)
-            conn.info["tlog_edge"] = (size, edge)
+            conn.info["tlog_edge"] = (size, head, edge)
 
     def _begun(self, conn: Connection) -> None:
         conn.info.pop("tlog_edge", None)  # nothing staged by an earlier, abandoned transaction survives
