@@ -189,7 +189,9 @@ def cmd_restore(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    """init, backup, restore."""
+    """init, backup, restore, db copy."""
+    from app.commands import dbcopy
+
     data_help = "data directory (default: $VERIROS_DATA_DIR, else ./veriros-data)"
     p = sub.add_parser("init", help="create a new CA: data directory, database and signing key")
     p.add_argument("--data-dir", default=os.environ.get("VERIROS_DATA_DIR"), help=data_help)
@@ -202,3 +204,4 @@ def register(sub: Any) -> None:
     p.add_argument("backup", help="a file written by `veriros backup`")
     p.add_argument("--data-dir", default=os.environ.get("VERIROS_DATA_DIR"), help=data_help)
     p.set_defaults(func=cmd_restore)
+    dbcopy.register(sub)
