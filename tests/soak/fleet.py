@@ -4,6 +4,7 @@ that turn the ledger into run-independent facts (so a killed run can be compared
 from __future__ import annotations
 
 import json
+import random
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ def robot_tokens(srv: Server, robot_ids: list[str]) -> dict[str, str]:
     from app.config import Settings
     from app.db import make_engine
 
-    engine = make_engine(Settings(data_dir=srv.data_dir).database_url)
+    engine = make_engine(Settings(data_dir=srv.data_dir, db_url=srv.env.get("VERIROS_DB_URL")).database_url)
     try:
         with Session(engine) as s:
             return {rid: create_token(s, "robot", rid)[0] for rid in robot_ids}
@@ -169,6 +170,29 @@ def wait_caught_up(srv: Server, auditor: str, cert_ids: list[str], timeout: floa
             assert time.monotonic() < deadline, f"worker did not catch up to {head}: " \
                                                 f"{min(s['evaluated_through'] for s in sts.values())}"
             time.sleep(0.1)
+
+
+def killer_by_progress(srv: Any, acks: Acks, total: int, kills: int, rng: random.Random,
+                       log: list[float]) -> None:
+    """SIGKILL when the acknowledged tuples pass 1/(kills+1), 2/(kills+1), ... of `total` (plus jitter), so
+    every kill lands while robots are sending, however fast the machine is."""
+    for n in range(1, kills + 1):
+        target = total * n / (kills + 1) + rng.uniform(0, total / (4 * (kills + 1)))
+        while True:
+            with acks.lock:
+                done = sum(len(v) for v in acks.tuples.values())
+            if done >= target:
+                break
+            time.sleep(0.01)
+        srv.kill()
+        log.append(time.monotonic())
+        time.sleep(rng.uniform(0.0, 0.3))
+        srv.start()
+
+
+def final_statuses(srv: Any, auditor: str, mission_of: dict[str, str]) -> dict[str, Any]:
+    statuses = wait_caught_up(srv, auditor, list(mission_of))
+    return {mission_of[cid]: (s["status"], s["reason"], s["property_id"]) for cid, s in statuses.items()}
 
 
 def evidence_seqs(srv: Server, auditor: str, cert_id: str) -> list[int]:

@@ -16,13 +16,14 @@ from tests.soak.fleet import (
     Acks,
     entries,
     evidence_seqs,
+    final_statuses,
+    killer_by_progress,
     ledger_ok,
     mission,
     post_until_acked,
     robot_tokens,
     script,
     transitions_by_mission,
-    wait_caught_up,
 )
 
 KILLS = env_int("VERIROS_SOAK_KILLS", 3)
@@ -39,24 +40,6 @@ def killer(srv: Server, stop: threading.Event, kills: int, rng: random.Random, l
         srv.kill()
         log.append(time.monotonic())
         time.sleep(rng.uniform(0.0, 0.3))     # clients hit a dead port meanwhile
-        srv.start()
-
-
-def killer_by_progress(srv: Server, acks: Acks, total: int, kills: int, rng: random.Random,
-                       log: list[float]) -> None:
-    """SIGKILL when the acknowledged tuples pass 1/(kills+1), 2/(kills+1), ... of `total` (plus jitter), so
-    every kill lands while robots are sending, however fast the machine is."""
-    for n in range(1, kills + 1):
-        target = total * n / (kills + 1) + rng.uniform(0, total / (4 * (kills + 1)))
-        while True:
-            with acks.lock:
-                done = sum(len(v) for v in acks.tuples.values())
-            if done >= target:
-                break
-            time.sleep(0.01)
-        srv.kill()
-        log.append(time.monotonic())
-        time.sleep(rng.uniform(0.0, 0.3))
         srv.start()
 
 
@@ -170,11 +153,6 @@ def run_fleet(srv: Server, kills: int,
         assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
         assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
     return final, transitions_by_mission(srv, auditor, mission_of), acks, auditor, mission_of
-
-
-def final_statuses(srv: Server, auditor: str, mission_of: dict[str, str]) -> dict[str, Any]:
-    statuses = wait_caught_up(srv, auditor, list(mission_of))
-    return {mission_of[cid]: (s["status"], s["reason"], s["property_id"]) for cid, s in statuses.items()}
 
 
 def test_sigkill_during_ingestion_keeps_every_202_and_the_statuses_of_an_uninterrupted_run(
