@@ -4,6 +4,7 @@ refusals (non-empty target, no source, bad URL) leave the target as it was."""
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -11,6 +12,7 @@ from typing import Any
 
 import pytest
 
+from tests import pg
 from tests.e2e.conftest import Server
 from tests.security.support import post_json
 from tests.soak.fleet import mission, robot_tokens, script
@@ -34,14 +36,15 @@ def used_ca(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
                 r = post_json(c, f"/v1/certificates/{cert['id']}/evidence", {"tuples": script(i, cert, 60)})
                 assert r.status_code == 202, r.text
         with srv.client(auditor) as c:
-            head = c.get("/v1/ledger/head").json()["seq"]
             deadline = time.monotonic() + 60
-            while True:
+            while True:  # until the worker has evaluated everything, its own status entries included
+                head = c.get("/v1/ledger/head").json()["seq"]
                 sts = {cert["id"]: c.get(f"/v1/certificates/{cert['id']}/status").json() for _, cert in certs}
-                if all(s["evaluated_through"] >= head for s in sts.values()):
+                if all(s["evaluated_through"] >= head for s in sts.values()) and \
+                        c.get("/v1/ledger/head").json()["seq"] == head:
                     break
                 assert time.monotonic() < deadline, "the worker did not catch up"
-                time.sleep(0.1)
+                time.sleep(0.2)
         yield {"srv": srv, "auditor": auditor, "head": head,
                "statuses": {cid: (s["status"], s["reason"]) for cid, s in sts.items()}}
     finally:
@@ -62,9 +65,12 @@ def check_copy_serves(used: dict[str, Any], target: str, tmp_path: Path) -> None
     assert report["tables"]["ledger_entries"] == used["head"] and report["tables"]["certificates"] == 3
     assert "ledger verified on the copy" in out.stderr and "password" not in out.stderr
 
-    env = {"VERIROS_DB_URL": target}
-    copied = Server(srv.data_dir, env=env)  # the same data directory: its keys and high-water mark
-    verify = copied.cli("ledger", "verify", "--data-dir", str(srv.data_dir))
+    # The copy is served with the data directory's keys and high-water mark: a copy of it, as the module's
+    # other tests copy the same source again (and the mark grows with what the copy appends).
+    data_dir = tmp_path / "served"
+    shutil.copytree(srv.data_dir, data_dir, ignore=shutil.ignore_patterns("veriros.db*", "*.log"))
+    copied = Server(data_dir, env={"VERIROS_DB_URL": target})
+    verify = copied.cli("ledger", "verify", "--data-dir", str(data_dir))
     assert verify.returncode == 0 and json.loads(verify.stdout)["entries"] == used["head"], verify.stderr
     copied.start()
     try:
@@ -87,6 +93,34 @@ def check_copy_serves(used: dict[str, Any], target: str, tmp_path: Path) -> None
 
 def test_copy_into_an_empty_sqlite_file_verifies_and_serves(used_ca: dict[str, Any], tmp_path: Path) -> None:
     check_copy_serves(used_ca, f"sqlite:///{tmp_path / 'copy.db'}", tmp_path)
+
+
+def test_copy_into_a_migrated_empty_postgresql_database(used_ca: dict[str, Any], tmp_path: Path,
+                                                        request: pytest.FixtureRequest) -> None:
+    with pg.test_database(request) as url:  # at head, holding only what the migrations seed
+        check_copy_serves(used_ca, url, tmp_path)
+
+
+def admin_sql(database: str, sql: str) -> None:
+    import psycopg
+
+    with psycopg.connect(pg.url_for(database).replace("+psycopg", ""), autocommit=True) as conn:
+        conn.execute(sql)  # type: ignore[arg-type]
+
+
+def test_copy_into_a_new_postgresql_database_migrates_it(used_ca: dict[str, Any], tmp_path: Path,
+                                                        request: pytest.FixtureRequest) -> None:
+    with pg.test_database(request) as url:
+        name = url.rsplit("/", 1)[1] + "_new"
+        admin_sql("postgres", f'CREATE DATABASE "{name}"')  # no schema at all
+        try:
+            admin_sql(name, "CREATE TABLE orders (id int)")
+            out = copy(used_ca["srv"], pg.url_for(name))
+            assert out.returncode == 1 and "tables this CA does not use (orders)" in out.stderr, out.stderr
+            admin_sql(name, "DROP TABLE orders")
+            check_copy_serves(used_ca, pg.url_for(name), tmp_path)
+        finally:
+            admin_sql("postgres", f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def test_refusals_are_one_line_with_exit_codes(used_ca: dict[str, Any], tmp_path: Path) -> None:

@@ -1,26 +1,19 @@
-"""PostgreSQL for the fault runs: a fresh database on the shared server (dropped after), and a private cluster
-(initdb + pg_ctl into a temporary directory, its own port) for the runs that stop and start the database
-itself: the shared server is never restarted or reconfigured.
-
-The shared server is 127.0.0.1:5432, user postgres, trust auth ($VERIROS_TEST_PG_URL overrides it).
-"""
+"""A private PostgreSQL cluster (initdb + pg_ctl into a temporary directory, its own port) for the runs that
+stop and start the database itself, and for benchmarks that count the database server's CPU: the shared
+server (tests/pg.py) is never restarted or reconfigured, and other users' load never shows up in ours."""
 
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 import subprocess
 import tempfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from app.localserver import free_port
 
-SHARED = os.environ.get("VERIROS_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
 
@@ -34,24 +27,6 @@ def _admin(url: str, sql: str) -> None:
 
 def _with_database(url: str, name: str) -> str:
     return url.rsplit("/", 1)[0] + "/" + name
-
-
-@contextmanager
-def fresh_database(prefix: str, server_url: str = SHARED) -> Iterator[str]:
-    """A new, empty database on `server_url` for one test; dropped (its connections ended) afterwards."""
-    try:
-        import psycopg  # noqa: F401
-    except ImportError:
-        pytest.skip("psycopg is not installed: the PostgreSQL fault runs need it")
-    name = f"{prefix}_{secrets.token_hex(4)}"
-    try:
-        _admin(server_url, f'CREATE DATABASE "{name}"')
-    except Exception as exc:  # noqa: BLE001 - any failure to reach the server is a skip, said once
-        pytest.skip(f"no PostgreSQL at {server_url.split('@')[-1]}: {str(exc).splitlines()[0]}")
-    try:
-        yield _with_database(server_url, name)
-    finally:
-        _admin(server_url, f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 class PrivatePostgres:
