@@ -1,0 +1,236 @@
+"""Fault runs on PostgreSQL with real processes (SPEC §16): two and four `veriros serve --no-worker` processes
+and two `veriros worker` processes on one database, robots sending evidence while fleet clients keep admitting,
+SIGKILLs of random processes at random moments; then the database itself stopped and started under load (a
+private cluster: the shared server is never touched). Each run is compared with one uninterrupted SQLite run
+of the same input: every 201/202 durable, one unbroken chain, the same status changes and final statuses.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests import pg
+from tests.e2e.conftest import Server
+from tests.security.support import post_json
+from tests.soak.cluster import Cluster, wait_healthy
+from tests.soak.conftest import env_int
+from tests.soak.fleet import (
+    Acks,
+    entries,
+    evidence_seqs,
+    final_statuses,
+    killer_by_progress,
+    ledger_ok,
+    mission,
+    post_until_acked,
+    robot_tokens,
+    script,
+    transitions_by_mission,
+)
+from tests.soak.pg import PrivatePostgres
+
+KILLS = env_int("VERIROS_SOAK_KILLS", 3)
+MISSIONS = env_int("VERIROS_SOAK_MISSIONS", 10)
+# Shorter scripts than the SQLite runs' (they still revoke, degrade and recover): three runs of up to six
+# processes each must fit CI's soak budget on two shared cores.
+TUPLES = env_int("VERIROS_SOAK_PG_TUPLES", 100)
+BATCH = 10
+ADMITTERS = 2
+
+Fault = Callable[[Any, Acks, int], list[str]]
+
+
+def by_progress(kills: int, seed: int) -> Fault:
+    """SIGKILL a random process each time another 1/(kills+1) of the tuples is acknowledged."""
+    def run(target: Any, acks: Acks, total: int) -> list[str]:
+        killer_by_progress(target, acks, total, kills, random.Random(seed), [])
+        return list(getattr(target, "kills", ["server"] * kills))
+    return run
+
+
+def mixed_run(target: Any, fault: Fault | None) -> dict[str, Any]:
+    """Admit MISSIONS scripted missions; then one robot per mission sends its script in batches while ADMITTERS
+    fleet clients keep admitting (Idempotency-Key, retried like the bridge) and `fault` strikes. Checks what
+    must hold whatever happened and returns what an uninterrupted run must equal."""
+    fleet, auditor = target.token("fleet"), target.token("auditor")
+    certs: dict[int, dict[str, Any]] = {}
+    with target.client(fleet) as c:
+        for i in range(MISSIONS):
+            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
+            assert r.status_code == 201, r.text
+            certs[i] = r.json()["certificate"]
+    by_robot = robot_tokens(target, [f"soak-r{i}" for i in certs])
+    acks = Acks()
+    deadline = time.monotonic() + 300
+    sending = threading.Event()
+
+    def robot(i: int) -> None:
+        cid = certs[i]["id"]
+        tuples = script(i, certs[i], TUPLES)
+        for k in range(0, len(tuples), BATCH):
+            batch = tuples[k:k + BATCH]
+            r = post_until_acked(target, by_robot[f"soak-r{i}"], f"/v1/certificates/{cid}/evidence",
+                                 {"tuples": batch}, 202, acks, deadline)
+            if r is not None and r.status_code == 202:
+                with acks.lock:
+                    acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
+
+    def admitter(w: int) -> None:
+        n = 0
+        while sending.is_set():
+            key = f"w{w}-{n}"
+            r = post_until_acked(target, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks,
+                                 deadline, headers={"Idempotency-Key": key})
+            if r is not None and r.status_code == 201:
+                cert = r.json()["certificate"]
+                with acks.lock:
+                    acks.certs[key] = cert["id"]
+                    acks.jws[cert["id"]] = cert["jws"]
+            n += 1
+
+    sending.set()
+    robots = [threading.Thread(target=robot, args=(i,)) for i in certs]
+    admitters = [threading.Thread(target=admitter, args=(w,)) for w in range(ADMITTERS)]
+    for t in robots + admitters:
+        t.start()
+    struck = fault(target, acks, MISSIONS * TUPLES) if fault else []
+    for t in robots:
+        t.join(300)
+    sending.clear()
+    for t in admitters:
+        t.join(120)
+    assert not acks.errors, acks.errors[:5]
+
+    mission_of = {c["id"]: f"soak-{i}" for i, c in certs.items()}
+    final = final_statuses(target, auditor, mission_of)
+    for cid, seqs in acks.tuples.items():
+        stored = evidence_seqs(target, auditor, cid)
+        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
+        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
+        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+    assert len(set(acks.certs.values())) == len(acks.certs), "two keys answered with one certificate"
+    with target.client(fleet) as c:
+        for cid, jws in acks.jws.items():
+            r = c.get(f"/v1/certificates/{cid}")
+            assert r.status_code == 200 and r.json()["jws"] == jws, f"201 for {cid}, but it is gone or changed"
+    admitted = [e["certificate_id"] for e in entries(target, auditor) if e["kind"] == "admission"]
+    assert sorted(admitted) == sorted([*acks.jws, *mission_of]), \
+        "admission entries must be exactly the acknowledged certificates (one per Idempotency-Key)"
+    v = ledger_ok(target, auditor)
+    assert v["ok"] is True, v
+    return {"final": final, "transitions": transitions_by_mission(target, auditor, mission_of), "acks": acks,
+            "auditor": auditor, "mission_of": mission_of, "struck": struck, "entries": v["entries"],
+            "admitted_concurrently": len(acks.jws)}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The uninterrupted run: one plain `veriros serve` (worker child) on SQLite."""
+    srv = Server(tmp_path_factory.mktemp("reference") / "ca").start()
+    try:
+        out = mixed_run(srv, None)
+    finally:
+        srv.stop()
+    assert {s for s, _, _ in out["final"].values()} >= {"valid", "revoked"}, out["final"]  # the script does both
+    assert any(len(ts) >= 2 for ts in out["transitions"].values())
+    return out
+
+
+def same_as_reference(got: dict[str, Any], want: dict[str, Any]) -> None:
+    assert got["final"] == want["final"]
+    assert got["transitions"] == want["transitions"], "status changes differ from the uninterrupted run"
+
+
+def cli_verify(cluster: Cluster) -> None:
+    out = cluster.cli("ledger", "verify", "--data-dir", str(cluster.data_dir))
+    assert out.returncode == 0 and '"ok": true' in out.stdout, out.stdout + out.stderr
+
+
+@pytest.fixture
+def pg_url(request: pytest.FixtureRequest) -> Iterator[str]:
+    with pg.test_database(request) as url:
+        yield url
+
+
+@pytest.mark.parametrize("apis", [2, 4])
+def test_sigkill_of_api_and_worker_processes_on_postgresql(apis: int, pg_url: str, tmp_path: Path,
+                                                           reference: dict[str, Any], soak_report: Any) -> None:
+    cluster = Cluster(tmp_path / "ca", pg_url, apis=apis, workers=2, seed=apis).start()
+    try:
+        got = mixed_run(cluster, by_progress(KILLS, seed=apis))
+        assert len(got["struck"]) == KILLS and got["acks"].retries > 0, "no request met a dead process"
+        same_as_reference(got, reference)
+        cluster.kill()  # once more, idle: a restart must not re-apply anything
+        cluster.start()
+        assert final_statuses(cluster, got["auditor"], got["mission_of"]) == reference["final"]
+        assert transitions_by_mission(cluster, got["auditor"], got["mission_of"]) == reference["transitions"]
+        soak_report[f"pg_sigkill_{apis}_apis"] = {
+            "apis": apis, "workers": 2, "kills": got["struck"] + cluster.kills[-1:], "missions": MISSIONS,
+            "tuples": MISSIONS * TUPLES, "admitted_concurrently": got["admitted_concurrently"],
+            "client_retries": got["acks"].retries, "ledger_entries": got["entries"],
+            "status_changes": sum(len(t) for t in got["transitions"].values())}
+    finally:
+        cluster.stop()
+    cli_verify(cluster)
+
+
+def database_restarts(pg: PrivatePostgres, restarts: int, seed: int, probe: dict[str, Any]) -> Fault:
+    """Stop the database (a crash: `pg_ctl -m immediate`) at progress points, probe the API while it is down,
+    start it again."""
+    rng = random.Random(seed)
+
+    def run(target: Any, acks: Acks, total: int) -> list[str]:
+        for n in range(1, restarts + 1):
+            goal = total * n / (restarts + 1) + rng.uniform(0, total / (4 * (restarts + 1)))
+            while True:
+                with acks.lock:
+                    if sum(len(v) for v in acks.tuples.values()) >= goal:
+                        break
+                time.sleep(0.01)
+            pg.stop("immediate")
+            try:
+                for s in target.apis:  # every API process is up and says so, with the database down
+                    r = httpx.post(s.url + "/v1/admissions", content=b"{}", timeout=30, trust_env=False,
+                                   headers={"Authorization": f"Bearer {probe['fleet']}",
+                                            "Content-Type": "application/json"})
+                    probe["down"].append(r.status_code)
+                    probe["ready_down"].append(httpx.get(s.url + "/readyz", timeout=30, trust_env=False).status_code)
+                time.sleep(rng.uniform(0.5, 1.5))
+            finally:
+                pg.start()
+        return ["database"] * restarts
+    return run
+
+
+def test_database_restarted_under_load_answers_503_then_recovers(tmp_path: Path, reference: dict[str, Any],
+                                                                soak_report: Any) -> None:
+    restarts = max(1, KILLS - 1)
+    pg = PrivatePostgres().init()
+    try:
+        url = pg.database("veriros_restart")
+        cluster = Cluster(tmp_path / "ca", url, apis=2, workers=2, seed=3).start()
+        try:
+            probe: dict[str, Any] = {"fleet": cluster.token("fleet"), "down": [], "ready_down": []}
+            got = mixed_run(cluster, database_restarts(pg, restarts, seed=11, probe=probe))
+            assert probe["down"] and set(probe["down"]) == {503}, f"with the database down: {probe['down']}"
+            assert set(probe["ready_down"]) == {503}, f"/readyz with the database down: {probe['ready_down']}"
+            assert cluster.all_alive(), "a process died when the database went away"
+            same_as_reference(got, reference)
+            wait_healthy(cluster)
+            soak_report["pg_database_restart"] = {
+                "restarts": restarts, "apis": 2, "workers": 2, "missions": MISSIONS, "tuples": MISSIONS * TUPLES,
+                "admitted_concurrently": got["admitted_concurrently"], "client_retries": got["acks"].retries,
+                "answers_while_down": sorted(set(probe["down"])), "ledger_entries": got["entries"]}
+        finally:
+            cluster.stop()
+        cli_verify(cluster)
+    finally:
+        pg.destroy()
