@@ -80,7 +80,10 @@ class Cluster:
 
         def run(s: LocalServer) -> None:
             try:
-                s.start("--no-worker")
+                try:
+                    s.start("--no-worker")
+                except RuntimeError:  # not up within 30 s: several processes importing at once on a busy machine
+                    s.start("--no-worker")
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 failures.append(exc)
 
