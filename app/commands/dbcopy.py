@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import tempfile
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +111,7 @@ def _refuse_non_empty(conn: Any, seeds: dict[str, int], target: str) -> None:
 
 def _copy_tables(src: Any, dst: Any, seeds: dict[str, int]) -> dict[str, int]:
     """Copy every table of the source into the (migrated, empty) target, in one transaction of `dst`."""
-    from sqlalchemy import MetaData, insert, select
+    from sqlalchemy import DateTime, MetaData, insert, select
 
     smeta, dmeta = MetaData(), MetaData()
     smeta.reflect(bind=src)
@@ -129,10 +130,18 @@ def _copy_tables(src: Any, dst: Any, seeds: dict[str, int]) -> dict[str, int]:
         if seeds.get(table.name):
             dst.execute(table.delete())  # the migration's seed row is replaced by the source's own
         keys = list(source.primary_key.columns) or list(source.columns)
+        # SQLite keeps the CA's timestamps as naive UTC text; a TIMESTAMPTZ column must be told they are UTC
+        # (else PostgreSQL reads them in the session's time zone).
+        aware = [c.name for c in table.columns if isinstance(c.type, DateTime) and c.type.timezone]
         rows = src.execution_options(yield_per=CHUNK).execute(select(source).order_by(*keys))
         n = 0
         for part in rows.partitions(CHUNK):
             batch = [dict(r._mapping) for r in part]
+            for row in batch:
+                for name in aware:
+                    v = row.get(name)
+                    if isinstance(v, datetime) and v.tzinfo is None:
+                        row[name] = v.replace(tzinfo=timezone.utc)
             dst.execute(insert(table), batch)
             n += len(batch)
         copied[table.name] = n
@@ -166,7 +175,6 @@ def _verify(url: str) -> tuple[dict[str, Any], Any]:
 
 def copy_database(source: str, target: str) -> dict[str, Any]:
     """Migrate `target`, refuse it unless empty, copy `source` into it, verify; the report as a dict."""
-    from sqlalchemy import create_engine
     from sqlalchemy.exc import DBAPIError, OperationalError
 
     from app.db import make_engine, require_head, upgrade
@@ -174,7 +182,9 @@ def copy_database(source: str, target: str) -> dict[str, Any]:
     require_head(source)  # a copy at an older schema would be migrated twice over; `veriros migrate` first
     seeds = _seed_counts()
     try:
-        dst_engine = create_engine(target)
+        # The CA's own write engine: its sessions' settings (UTC), and the write lock (PostgreSQL's advisory
+        # lock, SQLite's BEGIN IMMEDIATE) held for the whole copy, so no server started meanwhile interleaves.
+        dst_engine = make_engine(target)
     except ImportError as exc:
         raise CommandError(f"no driver for {_shown(target)} ({exc.name} is not installed)") from None
     try:

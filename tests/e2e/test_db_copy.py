@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 import pytest
 
 from tests import pg
-from tests.e2e.conftest import Server
+from tests.e2e.conftest import VERIROS, Server
 from tests.security.support import post_json
 from tests.soak.fleet import mission, robot_tokens, script
 
@@ -58,7 +59,9 @@ def copy(srv: Server, target: str, *extra: str) -> Any:
 def check_copy_serves(used: dict[str, Any], target: str, tmp_path: Path) -> None:
     """Copy, then `ledger verify` and a server on the copy (same keys) answer as the original did."""
     srv: Server = used["srv"]
-    out = copy(srv, target, "--json")
+    # A session time zone far from UTC: SQLite's naive UTC timestamps must not be read as local time.
+    out = subprocess.run([VERIROS, "db", "copy", "--data-dir", str(srv.data_dir), "--to-db-url", target, "--json"],
+                         capture_output=True, text=True, timeout=300, env={**srv.env, "PGTZ": "Pacific/Auckland"})
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     assert report["ok"] is True and report["ledger"]["head_seq"] == used["head"]
@@ -71,6 +74,9 @@ def check_copy_serves(used: dict[str, Any], target: str, tmp_path: Path) -> None
     shutil.copytree(srv.data_dir, data_dir, ignore=shutil.ignore_patterns("veriros.db*", "*.log"))
     copied = Server(data_dir, env={"VERIROS_DB_URL": target})
     verify = copied.cli("ledger", "verify", "--data-dir", str(data_dir))
+    tokens = [json.loads(x.cli("token", "list", "--json", "--data-dir", str(d)).stdout)
+              for x, d in ((srv, srv.data_dir), (copied, data_dir))]
+    assert tokens[0] == tokens[1] and tokens[0]["tokens"], "tokens (and their timestamps) differ on the copy"
     assert verify.returncode == 0 and json.loads(verify.stdout)["entries"] == used["head"], verify.stderr
     copied.start()
     try:
@@ -95,9 +101,8 @@ def test_copy_into_an_empty_sqlite_file_verifies_and_serves(used_ca: dict[str, A
     check_copy_serves(used_ca, f"sqlite:///{tmp_path / 'copy.db'}", tmp_path)
 
 
-def test_copy_into_a_migrated_empty_postgresql_database(used_ca: dict[str, Any], tmp_path: Path,
-                                                        request: pytest.FixtureRequest) -> None:
-    with pg.test_database(request) as url:  # at head, holding only what the migrations seed
+def test_copy_into_a_migrated_empty_postgresql_database(used_ca: dict[str, Any], tmp_path: Path) -> None:
+    with pg.test_database() as url:  # at head, holding only what the migrations seed
         check_copy_serves(used_ca, url, tmp_path)
 
 
@@ -108,9 +113,8 @@ def admin_sql(database: str, sql: str) -> None:
         conn.execute(sql)  # type: ignore[arg-type]
 
 
-def test_copy_into_a_new_postgresql_database_migrates_it(used_ca: dict[str, Any], tmp_path: Path,
-                                                        request: pytest.FixtureRequest) -> None:
-    with pg.test_database(request) as url:
+def test_copy_into_a_new_postgresql_database_migrates_it(used_ca: dict[str, Any], tmp_path: Path) -> None:
+    with pg.test_database() as url:
         name = url.rsplit("/", 1)[1] + "_new"
         admin_sql("postgres", f'CREATE DATABASE "{name}"')  # no schema at all
         try:

@@ -155,8 +155,8 @@ def cli_verify(cluster: Cluster) -> None:
 
 
 @pytest.fixture
-def pg_url(request: pytest.FixtureRequest) -> Iterator[str]:
-    with pg.test_database(request) as url:
+def pg_url() -> Iterator[str]:
+    with pg.test_database() as url:
         yield url
 
 
