@@ -32,6 +32,7 @@ class LocalServer:
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = data_dir / "serve.log"
+        self.start_timeout_s = 30.0  # harnesses starting several servers at once on a busy machine raise it
 
     def start(self, *extra: str) -> "LocalServer":
         self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # serve refuses a directory others may write
@@ -40,7 +41,7 @@ class LocalServer:
                                       "--data-dir", str(self.data_dir), *extra],
                                      stdout=log, stderr=subprocess.STDOUT, env=self.env)
         log.close()
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"veriros serve exited: {self.log_path.read_text()[-3000:]}")
@@ -51,7 +52,7 @@ class LocalServer:
                 pass
             time.sleep(0.1)
         self.stop()
-        raise RuntimeError("veriros serve did not answer /healthz within 30 s")
+        raise RuntimeError(f"veriros serve did not answer /healthz within {self.start_timeout_s:.0f} s")
 
     def cli(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
         return subprocess.run([VERIROS, *args], capture_output=True, text=True, timeout=timeout, env=self.env)

@@ -216,11 +216,51 @@ def wait_worker(cluster: Cluster, auditor: str, cert_ids: list[str], timeout: fl
             time.sleep(0.2)
 
 
+class LockSampler:
+    """Samples the write lock (the advisory lock every write transaction takes) every 10 ms while running:
+    the share of samples in which it is held, and how many transactions wait for it on average."""
+
+    QUERY = ("SELECT count(*) FILTER (WHERE granted), count(*) FILTER (WHERE NOT granted) FROM pg_locks "
+             "WHERE locktype = 'advisory' AND database = (SELECT oid FROM pg_database "
+             "WHERE datname = current_database())")
+
+    def __init__(self, url: str | None) -> None:
+        self.url = url
+        self.samples: list[tuple[int, int]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> "LockSampler":
+        if self.url:
+            self._thread = threading.Thread(target=self._run)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        import psycopg
+
+        with psycopg.connect(self.url.replace("postgresql+psycopg://", "postgresql://", 1),  # type: ignore[union-attr]
+                             autocommit=True) as c:
+            while not self._stop.wait(0.01):
+                held, waiting = c.execute(self.QUERY).fetchone()  # type: ignore[misc]
+                self.samples.append((int(held), int(waiting)))
+
+    def __exit__(self, *_exc: Any) -> None:
+        self._stop.set()
+        if self._thread:
+            self._thread.join()
+
+    def figures(self) -> dict[str, float]:
+        n = max(1, len(self.samples))
+        return {"held": sum(1 for h, _ in self.samples if h) / n, "waiting": sum(w for _, w in self.samples) / n}
+
+
 class Setup:
     """One database with its API processes and worker, the certificates and tokens the load uses."""
 
     def __init__(self, name: str, data_dir: Path, db_url: str | None, apis: int, server_pids: Any) -> None:
         self.name = name
+        self.db_url = db_url
         self.cluster = Cluster(data_dir, db_url, apis=apis, workers=1).start()
         self.meter = CpuMeter({
             "API processes": lambda: [s.proc.pid for s in self.cluster.apis if s.proc],
@@ -241,10 +281,17 @@ class Setup:
     def measure(self, n_apis: int) -> None:
         wait_worker(self.cluster, self.auditor, [c["id"] for c in self.certs])
         r = self.results.setdefault(n_apis, {"ingest": [], "ingest_cpu": [], "status": [], "status_cpu": [],
-                                             "wall": []})
+                                             "lock": []})
+        first = self.ledger_sql("SELECT COALESCE(MAX(seq), 0) FROM ledger_entries") + 1
         before, t0 = self.meter.sample(), time.perf_counter()
-        r["ingest"].append(ingest(self.cluster, n_apis, self.certs, self.tokens, self.next_seq))
+        with LockSampler(self.db_url) as lock:
+            r["ingest"].append(ingest(self.cluster, n_apis, self.certs, self.tokens, self.next_seq))
         wall = time.perf_counter() - t0
+        r["lock"].append(lock.figures())
+        # One write transaction stamps all its entries with one recorded_at: distinct stamps = group commits.
+        commits = self.ledger_sql("SELECT COUNT(DISTINCT recorded_at) FROM ledger_entries "
+                                  f"WHERE kind = 'evidence' AND seq >= {first}")
+        r.setdefault("per_commit", []).append(ROBOTS * BATCHES / max(1, commits))
         self.next_seq += BATCHES * BATCH
         r["ingest_cpu"].append({k: v / wall for k, v in delta(before, self.meter.sample()).items()})
         wait_worker(self.cluster, self.auditor, [c["id"] for c in self.certs])
@@ -252,6 +299,16 @@ class Setup:
         r["status"].append(status_rate(self.cluster, n_apis, self.paths))
         wall = time.perf_counter() - t0
         r["status_cpu"].append({k: v / wall for k, v in delta(before, self.meter.sample()).items()})
+
+    def ledger_sql(self, query: str) -> int:
+        from sqlalchemy import create_engine, text
+
+        engine = create_engine(self.cluster.settings().database_url)
+        try:
+            with engine.connect() as c:
+                return int(c.execute(text(query)).scalar_one())
+        finally:
+            engine.dispose()
 
     def stop(self) -> None:
         self.cluster.stop()
@@ -325,6 +382,14 @@ def main() -> None:
     print("  CPU in cores busy during the measurement: API processes, worker, database server, load generator")
     for r in rows:
         print(f"  {r[0]:<{width}}  {r[1]:>16}  {r[2]:<38} {r[3]}")
+    print(f"  batches per write transaction (group commit), median: SQLite 1 API "
+          f"{statistics.median(sqlite.results[1]['per_commit']):.1f}; PostgreSQL "
+          + ", ".join(f"{n} API {statistics.median(pgs.results[n]['per_commit']):.1f}" for n in PG_APIS))
+    for n in PG_APIS:
+        locks = pgs.results[n]["lock"]
+        print(f"  write lock during PostgreSQL ingestion, {n} API: held in "
+              f"{statistics.median(x['held'] for x in locks):.0%} of 10 ms samples, "
+              f"{statistics.median(x['waiting'] for x in locks):.1f} transactions waiting on average")
     for n in PG_APIS:
         print(f"  per round, PostgreSQL {n} API: ingestion "
               + ", ".join(f"{x:,.0f}" for x in pgs.results[n]["ingest"])

@@ -62,6 +62,7 @@ class Cluster:
         self.apis = [LocalServer(data_dir, self.env) for _ in range(apis)]
         for k, s in enumerate(self.apis):
             s.log_path = data_dir / f"serve-{k}.log"
+            s.start_timeout_s = 180.0  # several processes importing at once on two shared cores
         self.workers = [Worker(data_dir, self.apis[0].env, f"worker-{k}") for k in range(workers)]
         self.rng = random.Random(seed)
         self.kills: list[str] = []
@@ -80,10 +81,7 @@ class Cluster:
 
         def run(s: LocalServer) -> None:
             try:
-                try:
-                    s.start("--no-worker")
-                except RuntimeError:  # not up within 30 s: several processes importing at once on a busy machine
-                    s.start("--no-worker")
+                s.start("--no-worker")
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
                 failures.append(exc)
 
