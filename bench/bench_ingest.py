@@ -164,31 +164,7 @@ def http_ingest(srv: Server, fleet: httpx.Client, robots: int, batches_each: int
     reqs = [[RawHTTP.request("POST", f"/v1/certificates/{c['id']}/evidence",
                              body([timing_tuple(c, b * BATCH + j, 5) for j in range(BATCH)]), tokens[i])
              for b in range(batches_each)] for i, c in enumerate(certs)]
-    lat: list[float] = []
-    lock = threading.Lock()
-    start = threading.Barrier(robots + 1)
-
-    def run(i: int) -> None:
-        cl = RawHTTP(srv.port)
-        start.wait()
-        mine = []
-        for raw in reqs[i]:
-            t0 = time.perf_counter()
-            status, resp = cl.send(raw)
-            mine.append(time.perf_counter() - t0)
-            assert status == 202, resp[:300]
-        cl.close()
-        with lock:
-            lat.extend(mine)
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(robots)]
-    for t in threads:
-        t.start()
-    start.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    dt = time.perf_counter() - t0
+    dt, lat = send_all([srv.port], reqs)
     return robots * batches_each * BATCH / dt, lat
 
 
@@ -298,17 +274,23 @@ def latency(srv: Server, fleet: httpx.Client, rate: int, seconds: float, probes:
 # ---------------------------------------------------------------------------------------------------- queries
 
 
-def query_rate(srv: Server, paths: list[str], threads: int, seconds: float) -> float:
+def query_rate(srv: Server, paths: list[str], threads: int, seconds: float, ports: list[int] | None = None) -> float:
+    """GETs/s from `threads` keep-alive connections cycling through `paths`; connection i goes to
+    ports[i % len(ports)] (default: the server's own port)."""
+    ports = ports or [srv.port]
     count = [0] * threads
     stop = threading.Event()
+    failures: list[str] = []
 
     def run(i: int) -> None:
-        cl = RawHTTP(srv.port)
+        cl = RawHTTP(ports[i % len(ports)])
         reqs = [RawHTTP.request("GET", p) for p in paths]
         j = i
         while not stop.is_set():
             status, resp = cl.send(reqs[j % len(reqs)])
-            assert status == 200, resp[:200]
+            if status != 200:
+                failures.append(f"{status} {resp[:200]!r}")
+                break
             count[i] += 1
             j += 1
         cl.close()
@@ -320,7 +302,43 @@ def query_rate(srv: Server, paths: list[str], threads: int, seconds: float) -> f
     stop.set()
     for t in ts:
         t.join()
+    assert not failures, failures[:3]
     return sum(count) / seconds
+
+
+def send_all(ports: list[int], reqs: list[list[bytes]], ok: int = 202) -> tuple[float, list[float]]:
+    """Send each connection's pre-encoded requests in order, all connections at once (connection i to
+    ports[i % len(ports)]); the seconds from the common start until the last answer, and each request's."""
+    start = threading.Barrier(len(reqs) + 1)
+    failures: list[str] = []
+    lat: list[float] = []
+    lock = threading.Lock()
+
+    def run(i: int) -> None:
+        cl = RawHTTP(ports[i % len(ports)])
+        start.wait()
+        mine = []
+        for raw in reqs[i]:
+            t0 = time.perf_counter()
+            status, resp = cl.send(raw)
+            mine.append(time.perf_counter() - t0)
+            if status != ok:
+                failures.append(f"{status} {resp[:200]!r}")
+                break
+        cl.close()
+        with lock:
+            lat.extend(mine)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(reqs))]
+    for t in threads:
+        t.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    dt = time.perf_counter() - t0
+    assert not failures, failures[:3]
+    return dt, lat
 
 
 def main() -> None:

@@ -39,7 +39,17 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.bench_ingest import BATCH, RawHTTP, admit, bare_sqlite, body, mission, timing_tuple  # noqa: E402
+from bench.bench_ingest import (  # noqa: E402
+    BATCH,
+    RawHTTP,
+    admit,
+    bare_sqlite,
+    body,
+    mission,
+    query_rate,
+    send_all,
+    timing_tuple,
+)
 from tests.soak.cluster import Cluster  # noqa: E402
 from tests.soak.pg import PrivatePostgres  # noqa: E402
 
@@ -151,58 +161,12 @@ def ingest(cluster: Cluster, n_apis: int, certs: list[dict[str, Any]], tokens: l
     reqs = [[RawHTTP.request("POST", f"/v1/certificates/{c['id']}/evidence",
                              body([timing_tuple(c, first_seq + b * BATCH + j, 5) for j in range(BATCH)]), tokens[i])
              for b in range(BATCHES)] for i, c in enumerate(certs)]
-    start = threading.Barrier(ROBOTS + 1)
-    failures: list[str] = []
-
-    def run(i: int) -> None:
-        cl = RawHTTP(cluster.apis[i % n_apis].port)
-        start.wait()
-        for raw in reqs[i]:
-            status, resp = cl.send(raw)
-            if status != 202:
-                failures.append(f"{status} {resp[:200]!r}")
-                break
-        cl.close()
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(ROBOTS)]
-    for t in threads:
-        t.start()
-    start.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    dt = time.perf_counter() - t0
-    assert not failures, failures[:3]
-    return ROBOTS * BATCHES * BATCH / dt
+    return ROBOTS * BATCHES * BATCH / send_all([s.port for s in cluster.apis[:n_apis]], reqs)[0]
 
 
 def status_rate(cluster: Cluster, n_apis: int, paths: list[str]) -> float:
-    count = [0] * ROBOTS
-    stop = threading.Event()
-    failures: list[str] = []
-
-    def run(i: int) -> None:
-        cl = RawHTTP(cluster.apis[i % n_apis].port)
-        reqs = [RawHTTP.request("GET", p) for p in paths]
-        j = i
-        while not stop.is_set():
-            status, resp = cl.send(reqs[j % len(reqs)])
-            if status != 200:
-                failures.append(f"{status} {resp[:200]!r}")
-                break
-            count[i] += 1
-            j += 1
-        cl.close()
-
-    ts = [threading.Thread(target=run, args=(i,)) for i in range(ROBOTS)]
-    for t in ts:
-        t.start()
-    time.sleep(STATUS_S)
-    stop.set()
-    for t in ts:
-        t.join()
-    assert not failures, failures[:3]
-    return sum(count) / STATUS_S
+    ports = [s.port for s in cluster.apis[:n_apis]]
+    return query_rate(cluster.apis[0], paths, ROBOTS, STATUS_S, ports=ports)
 
 
 def wait_worker(cluster: Cluster, auditor: str, cert_ids: list[str], timeout: float = 300) -> None:
@@ -325,6 +289,10 @@ def cpu_text(c: dict[str, float]) -> str:
 
 
 def main() -> None:
+    why = PrivatePostgres.unavailable()
+    if why:
+        print(f"bench_pg skipped: {why}")
+        return
     loads = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory(prefix="veriros-bench-pg-") as tmp_s:
         tmp = Path(tmp_s)

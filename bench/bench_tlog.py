@@ -36,6 +36,7 @@ from bench.bench_ingest import (  # noqa: E402
     body,
     mission,
     pct,
+    send_all,
     timing_tuple,
 )
 from tests.e2e.conftest import Server  # noqa: E402
@@ -108,24 +109,7 @@ def http_ingest_rate(srv: Server, robots: int, batches_each: int) -> float:
     reqs = [[RawHTTP.request("POST", f"/v1/certificates/{c['id']}/evidence",
                              body([timing_tuple(c, b * BATCH + j, 5) for j in range(BATCH)]), tokens[i])
              for b in range(batches_each)] for i, c in enumerate(certs)]
-    start = threading.Barrier(robots + 1)
-
-    def run(i: int) -> None:
-        cl = RawHTTP(srv.port)
-        start.wait()
-        for raw in reqs[i]:
-            status, resp = cl.send(raw)
-            assert status == 202, resp[:300]
-        cl.close()
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(robots)]
-    for t in threads:
-        t.start()
-    start.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    return robots * batches_each * BATCH / (time.perf_counter() - t0)
+    return robots * batches_each * BATCH / send_all([srv.port], reqs)[0]
 
 
 def start_server(data_dir: Path, with_tree: bool) -> Server:

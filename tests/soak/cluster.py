@@ -6,7 +6,6 @@ whatever was killed."""
 from __future__ import annotations
 
 import random
-import signal
 import subprocess
 import threading
 import time
@@ -18,38 +17,21 @@ import httpx
 from app.localserver import VERIROS, LocalServer
 
 
-class Worker:
-    """One `veriros worker` process."""
+class Worker(LocalServer):
+    """One `veriros worker` process (LocalServer's kill and stop; it has no port to answer on)."""
 
     def __init__(self, data_dir: Path, env: dict[str, str], name: str) -> None:
-        self.data_dir, self.env = data_dir, env
+        super().__init__(data_dir, env)
         self.log_path = data_dir / f"{name}.log"
-        self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self) -> "Worker":
+    def start(self, *extra: str) -> "Worker":
         with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen([VERIROS, "worker", "--data-dir", str(self.data_dir)], stdout=log,
+            self.proc = subprocess.Popen([VERIROS, "worker", "--data-dir", str(self.data_dir), *extra], stdout=log,
                                          stderr=subprocess.STDOUT, env=self.env)
         return self
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
-
-    def kill(self) -> None:
-        if self.alive():
-            assert self.proc is not None
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(timeout=30)
-
-    def stop(self) -> None:
-        if self.alive():
-            assert self.proc is not None
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
 
 
 class Cluster:
@@ -63,7 +45,7 @@ class Cluster:
         for k, s in enumerate(self.apis):
             s.log_path = data_dir / f"serve-{k}.log"
             s.start_timeout_s = 180.0  # several processes importing at once on two shared cores
-        self.workers = [Worker(data_dir, self.apis[0].env, f"worker-{k}") for k in range(workers)]
+        self.workers = [Worker(data_dir, self.env, f"worker-{k}") for k in range(workers)]
         self.rng = random.Random(seed)
         self.kills: list[str] = []
         self._next = 0

@@ -126,6 +126,31 @@ def post_until_acked(srv: Server, token: str, path: str, body: Any, ok: int, ack
     return None
 
 
+def admit_until(srv: Any, fleet: str, w: int, acks: Acks, stop: threading.Event, deadline: float) -> None:
+    """A fleet client admitting new missions one after the other until `stop`, each with its own
+    Idempotency-Key and retried like the bridge; the 201s go into `acks.certs` and `acks.jws`."""
+    n = 0
+    while not stop.is_set():
+        key = f"w{w}-{n}"
+        r = post_until_acked(srv, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks, deadline,
+                             headers={"Idempotency-Key": key})
+        if r is not None and r.status_code == 201:
+            cert = r.json()["certificate"]
+            with acks.lock:
+                acks.certs[key] = cert["id"]
+                acks.jws[cert["id"]] = cert["jws"]
+        n += 1
+
+
+def check_evidence(srv: Any, auditor: str, acks: Acks, mission_of: dict[str, str]) -> None:
+    """Every acknowledged tuple stored, none twice, in the robot's order."""
+    for cid, seqs in acks.tuples.items():
+        stored = evidence_seqs(srv, auditor, cid)
+        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
+        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
+        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+
+
 def entries(srv: Server, auditor: str) -> list[dict[str, Any]]:
     """Every ledger entry (JSON lines from the auditor endpoint), bodies parsed."""
     with srv.client(auditor) as c:

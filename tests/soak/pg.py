@@ -32,11 +32,22 @@ def _with_database(url: str, name: str) -> str:
 class PrivatePostgres:
     """A PostgreSQL cluster of our own, run as the `postgres` OS user (the server refuses root) on a free port."""
 
+    @staticmethod
+    def unavailable() -> str | None:
+        """Why a private cluster cannot run here, or None."""
+        if not (PG_BIN / "initdb").exists():
+            return f"no PostgreSQL binaries in {PG_BIN}"
+        if os.geteuid() == 0 and shutil.which("runuser") is None:
+            return "running as root without runuser (PostgreSQL refuses to run as root)"
+        return None
+
     def __init__(self) -> None:
-        if not (PG_BIN / "initdb").exists() or shutil.which("runuser") is None:
-            pytest.skip(f"no PostgreSQL binaries in {PG_BIN} (or no runuser) for a private cluster")
+        why = self.unavailable()
+        if why:
+            pytest.skip(f"no private PostgreSQL cluster: {why}")
         self.root = Path(tempfile.mkdtemp(prefix="veriros-pg-"))
-        shutil.chown(self.root, "postgres")
+        if os.geteuid() == 0:
+            shutil.chown(self.root, "postgres")
         self.data = self.root / "data"
         self.port = free_port()
         self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"

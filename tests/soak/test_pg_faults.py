@@ -24,8 +24,9 @@ from tests.soak.cluster import Cluster, wait_healthy
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
     Acks,
+    admit_until,
+    check_evidence,
     entries,
-    evidence_seqs,
     final_statuses,
     killer_by_progress,
     ledger_ok,
@@ -70,7 +71,7 @@ def mixed_run(target: Any, fault: Fault | None) -> dict[str, Any]:
     by_robot = robot_tokens(target, [f"soak-r{i}" for i in certs])
     acks = Acks()
     deadline = time.monotonic() + 300
-    sending = threading.Event()
+    stop = threading.Event()
 
     def robot(i: int) -> None:
         cid = certs[i]["id"]
@@ -83,39 +84,22 @@ def mixed_run(target: Any, fault: Fault | None) -> dict[str, Any]:
                 with acks.lock:
                     acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
 
-    def admitter(w: int) -> None:
-        n = 0
-        while sending.is_set():
-            key = f"w{w}-{n}"
-            r = post_until_acked(target, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks,
-                                 deadline, headers={"Idempotency-Key": key})
-            if r is not None and r.status_code == 201:
-                cert = r.json()["certificate"]
-                with acks.lock:
-                    acks.certs[key] = cert["id"]
-                    acks.jws[cert["id"]] = cert["jws"]
-            n += 1
-
-    sending.set()
     robots = [threading.Thread(target=robot, args=(i,)) for i in certs]
-    admitters = [threading.Thread(target=admitter, args=(w,)) for w in range(ADMITTERS)]
+    admitters = [threading.Thread(target=admit_until, args=(target, fleet, w, acks, stop, deadline))
+                 for w in range(ADMITTERS)]
     for t in robots + admitters:
         t.start()
     struck = fault(target, acks, MISSIONS * TUPLES) if fault else []
     for t in robots:
         t.join(300)
-    sending.clear()
+    stop.set()
     for t in admitters:
         t.join(120)
     assert not acks.errors, acks.errors[:5]
 
     mission_of = {c["id"]: f"soak-{i}" for i, c in certs.items()}
     final = final_statuses(target, auditor, mission_of)
-    for cid, seqs in acks.tuples.items():
-        stored = evidence_seqs(target, auditor, cid)
-        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
-        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
-        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+    check_evidence(target, auditor, acks, mission_of)
     assert len(set(acks.certs.values())) == len(acks.certs), "two keys answered with one certificate"
     with target.client(fleet) as c:
         for cid, jws in acks.jws.items():

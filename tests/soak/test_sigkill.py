@@ -14,8 +14,9 @@ from tests.security.support import post_json
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
     Acks,
+    admit_until,
+    check_evidence,
     entries,
-    evidence_seqs,
     final_statuses,
     killer_by_progress,
     ledger_ok,
@@ -56,21 +57,8 @@ def test_sigkill_during_admissions_loses_no_201_and_duplicates_nothing(tmp_path:
         stop = threading.Event()
         deadline = time.monotonic() + 120
 
-        def admitter(w: int) -> None:
-            n = 0
-            while not stop.is_set():
-                key = f"w{w}-{n}"
-                r = post_until_acked(srv, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks,
-                                     deadline, headers={"Idempotency-Key": key})
-                if r is not None and r.status_code == 201:
-                    cert = r.json()["certificate"]
-                    with acks.lock:
-                        acks.certs[key] = cert["id"]
-                        acks.jws[cert["id"]] = cert["jws"]
-                n += 1
-
         kill_times: list[float] = []
-        workers = [threading.Thread(target=admitter, args=(w,)) for w in range(4)]
+        workers = [threading.Thread(target=admit_until, args=(srv, fleet, w, acks, stop, deadline)) for w in range(4)]
         for t in workers:
             t.start()
         killer(srv, threading.Event(), KILLS, random.Random(5), kill_times)
@@ -147,11 +135,7 @@ def run_fleet(srv: Server, kills: int,
     assert len(kill_times) == kills
     mission_of = {c["id"]: f"soak-{i}" for i, c in certs.items()}
     final = final_statuses(srv, auditor, mission_of)
-    for cid, seqs in acks.tuples.items():
-        stored = evidence_seqs(srv, auditor, cid)
-        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
-        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
-        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+    check_evidence(srv, auditor, acks, mission_of)
     return final, transitions_by_mission(srv, auditor, mission_of), acks, auditor, mission_of
 
 
