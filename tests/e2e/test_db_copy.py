@@ -139,3 +139,23 @@ def test_refusals_are_one_line_with_exit_codes(used_ca: dict[str, Any], tmp_path
     for out, code, text in cases:
         assert (out.returncode, out.stderr.count("\n")) == (code, 1) and text in out.stderr, out.stderr
     assert not (tmp_path / "x.db").exists()
+
+
+def test_a_source_whose_chain_is_broken_is_copied_but_fails_the_check(used_ca: dict[str, Any],
+                                                                      tmp_path: Path) -> None:
+    """The copy is checked, not trusted: an entry rewritten in the source (its stored hash no longer covers its
+    body, the links intact, so the insert trigger lets it through) makes the command exit 4 naming the seq."""
+    import sqlite3
+
+    src = tmp_path / "tampered"
+    shutil.copytree(used_ca["srv"].data_dir, src, ignore=shutil.ignore_patterns("*.log"))
+    db = sqlite3.connect(src / "veriros.db")
+    db.execute("DROP TRIGGER ledger_entries_no_update")
+    db.execute("UPDATE ledger_entries SET body = replace(body, '\"seq\":', '\"seq\": ') WHERE seq = 7")
+    db.commit()
+    db.close()
+    out = subprocess.run([VERIROS, "db", "copy", "--data-dir", str(src), "--to-db-url",
+                          f"sqlite:///{tmp_path / 'copy.db'}", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 4, out.stderr
+    assert json.loads(out.stdout)["ledger"]["verify"]["first_bad_seq"] == 7
+    assert "check FAILED: ledger chain broken at seq 7" in out.stderr
