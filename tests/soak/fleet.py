@@ -126,6 +126,32 @@ def post_until_acked(srv: Server, token: str, path: str, body: Any, ok: int, ack
     return None
 
 
+def admit_scripted(srv: Any, fleet: str, missions: int) -> dict[int, dict[str, Any]]:
+    """Admit missions 0..missions-1 (odd ones with a perception property); their certificates by mission."""
+    from tests.security.support import post_json
+
+    certs: dict[int, dict[str, Any]] = {}
+    with srv.client(fleet) as c:
+        for i in range(missions):
+            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
+            assert r.status_code == 201, r.text
+            certs[i] = r.json()["certificate"]
+    return certs
+
+
+def send_script(srv: Any, token: str, i: int, cert: dict[str, Any], n: int, batch: int, acks: Acks,
+                deadline: float) -> None:
+    """Robot i sends tuples 1..n of its script in batches, each retried until acknowledged (into `acks.tuples`)."""
+    cid = cert["id"]
+    tuples = script(i, cert, n)
+    for k in range(0, len(tuples), batch):
+        part = tuples[k:k + batch]
+        r = post_until_acked(srv, token, f"/v1/certificates/{cid}/evidence", {"tuples": part}, 202, acks, deadline)
+        if r is not None and r.status_code == 202:
+            with acks.lock:
+                acks.tuples.setdefault(cid, set()).update(t["seq"] for t in part)
+
+
 def admit_until(srv: Any, fleet: str, w: int, acks: Acks, stop: threading.Event, deadline: float) -> None:
     """A fleet client admitting new missions one after the other until `stop`, each with its own
     Idempotency-Key and retried like the bridge; the 201s go into `acks.certs` and `acks.jws`."""

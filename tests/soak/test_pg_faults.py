@@ -19,21 +19,19 @@ import pytest
 
 from tests import pg
 from tests.e2e.conftest import Server
-from tests.security.support import post_json
 from tests.soak.cluster import Cluster, wait_healthy
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
     Acks,
+    admit_scripted,
     admit_until,
     check_evidence,
     entries,
     final_statuses,
     killer_by_progress,
     ledger_ok,
-    mission,
-    post_until_acked,
     robot_tokens,
-    script,
+    send_script,
     transitions_by_mission,
 )
 from tests.soak.pg import PrivatePostgres
@@ -62,29 +60,14 @@ def mixed_run(target: Any, fault: Fault | None) -> dict[str, Any]:
     fleet clients keep admitting (Idempotency-Key, retried like the bridge) and `fault` strikes. Checks what
     must hold whatever happened and returns what an uninterrupted run must equal."""
     fleet, auditor = target.token("fleet"), target.token("auditor")
-    certs: dict[int, dict[str, Any]] = {}
-    with target.client(fleet) as c:
-        for i in range(MISSIONS):
-            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
-            assert r.status_code == 201, r.text
-            certs[i] = r.json()["certificate"]
+    certs = admit_scripted(target, fleet, MISSIONS)
     by_robot = robot_tokens(target, [f"soak-r{i}" for i in certs])
     acks = Acks()
     deadline = time.monotonic() + 300
     stop = threading.Event()
 
-    def robot(i: int) -> None:
-        cid = certs[i]["id"]
-        tuples = script(i, certs[i], TUPLES)
-        for k in range(0, len(tuples), BATCH):
-            batch = tuples[k:k + BATCH]
-            r = post_until_acked(target, by_robot[f"soak-r{i}"], f"/v1/certificates/{cid}/evidence",
-                                 {"tuples": batch}, 202, acks, deadline)
-            if r is not None and r.status_code == 202:
-                with acks.lock:
-                    acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
-
-    robots = [threading.Thread(target=robot, args=(i,)) for i in certs]
+    robots = [threading.Thread(target=send_script, args=(target, by_robot[f"soak-r{i}"], i, certs[i], TUPLES, BATCH,
+                                                         acks, deadline)) for i in certs]
     admitters = [threading.Thread(target=admit_until, args=(target, fleet, w, acks, stop, deadline))
                  for w in range(ADMITTERS)]
     for t in robots + admitters:

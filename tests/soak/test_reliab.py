@@ -15,13 +15,12 @@ from typing import Any
 import httpx
 
 from tests.e2e.conftest import VERIROS, Server
-from tests.security.support import post_json
 from tests.soak.conftest import env_float, env_int
 from tests.soak.fleet import (
     Acks,
+    admit_scripted,
     evidence_seqs,
     ledger_ok,
-    mission,
     post_until_acked,
     robot_tokens,
     script,
@@ -35,16 +34,6 @@ MISSIONS = env_int("VERIROS_SOAK_MISSIONS", 10)
 TUPLES = env_int("VERIROS_SOAK_TUPLES", 300)
 SECONDS = env_float("VERIROS_SOAK_SECONDS", 60)
 BATCH = 10
-
-
-def admit_all(srv: Server, fleet: str) -> dict[int, dict[str, Any]]:
-    certs: dict[int, dict[str, Any]] = {}
-    with srv.client(fleet) as c:
-        for i in range(MISSIONS):
-            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
-            assert r.status_code == 201, r.text
-            certs[i] = r.json()["certificate"]
-    return certs
 
 
 def send_scripts(servers: list[Server], certs: dict[int, dict[str, Any]], robots: dict[int, str],
@@ -85,7 +74,7 @@ def test_two_api_processes_and_a_worker_killed_again_and_again_give_the_uninterr
     reference = Server(tmp_path / "reference").start()
     try:
         fleet, auditor = reference.token("fleet"), reference.token("auditor")
-        certs = admit_all(reference, fleet)
+        certs = admit_scripted(reference, fleet, MISSIONS)
         tokens = robot_tokens(reference, [f"soak-r{i}" for i in certs])
         send_scripts([reference], certs, {i: tokens[f"soak-r{i}"] for i in certs}, Acks())
         want_final, want_transitions = outcome(reference, auditor, certs)
@@ -117,7 +106,7 @@ def test_two_api_processes_and_a_worker_killed_again_and_again_give_the_uninterr
 
     try:
         fleet, auditor = a.token("fleet"), a.token("auditor")
-        certs = admit_all(a, fleet)
+        certs = admit_scripted(a, fleet, MISSIONS)
         tokens = robot_tokens(a, [f"soak-r{i}" for i in certs])
         acks = Acks()
         k = threading.Thread(target=killer)
@@ -208,7 +197,7 @@ def test_robots_keep_working_while_slow_and_hostile_clients_push_every_limit(tmp
 
     try:
         fleet = srv.token("fleet")
-        certs = admit_all(srv, fleet)
+        certs = admit_scripted(srv, fleet, MISSIONS)
         tokens = robot_tokens(srv, [f"soak-r{i}" for i in certs])
         robots = {i: tokens[f"soak-r{i}"] for i in certs}
         seq = {i: 1 for i in certs}
@@ -303,7 +292,7 @@ def test_manual_revocations_while_the_worker_lags_keep_the_ledger_order(tmp_path
     reference = Server(tmp_path / "reference").start()
     try:
         fleet, auditor = reference.token("fleet"), reference.token("auditor")
-        certs = admit_all(reference, fleet)
+        certs = admit_scripted(reference, fleet, MISSIONS)
         tokens = robot_tokens(reference, [f"soak-r{i}" for i in certs])
         run_with_manual_revokes(reference, fleet, certs, {i: tokens[f"soak-r{i}"] for i in certs}, Acks())
         want_final, want_transitions = outcome(reference, auditor, certs)
@@ -316,7 +305,7 @@ def test_manual_revocations_while_the_worker_lags_keep_the_ledger_order(tmp_path
     kills = 0
     try:
         fleet, auditor = srv.token("fleet"), srv.token("auditor")
-        certs = admit_all(srv, fleet)
+        certs = admit_scripted(srv, fleet, MISSIONS)
         tokens = robot_tokens(srv, [f"soak-r{i}" for i in certs])
         acks = Acks()
         run_with_manual_revokes(srv, fleet, certs, {i: tokens[f"soak-r{i}"] for i in certs}, acks)

@@ -10,20 +10,18 @@ from pathlib import Path
 from typing import Any
 
 from tests.e2e.conftest import Server
-from tests.security.support import post_json
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
     Acks,
+    admit_scripted,
     admit_until,
     check_evidence,
     entries,
     final_statuses,
     killer_by_progress,
     ledger_ok,
-    mission,
-    post_until_acked,
     robot_tokens,
-    script,
+    send_script,
     transitions_by_mission,
 )
 
@@ -102,29 +100,14 @@ def run_fleet(srv: Server, kills: int,
     """Admit MISSIONS missions, then let one robot per mission send its script in batches (retrying like the
     bridge) while `kills` SIGKILLs hit the server. Returns statuses and transitions by mission."""
     fleet, auditor = srv.token("fleet"), srv.token("auditor")
-    certs: dict[int, dict[str, Any]] = {}
-    with srv.client(fleet) as c:
-        for i in range(MISSIONS):
-            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
-            assert r.status_code == 201, r.text
-            certs[i] = r.json()["certificate"]
+    certs = admit_scripted(srv, fleet, MISSIONS)
     by_robot = robot_tokens(srv, [f"soak-r{i}" for i in certs])
     robots = {i: by_robot[f"soak-r{i}"] for i in certs}
     acks = Acks()
     deadline = time.monotonic() + 300
 
-    def robot(i: int) -> None:
-        tuples = script(i, certs[i], TUPLES)
-        cid = certs[i]["id"]
-        for k in range(0, len(tuples), BATCH):
-            batch = tuples[k:k + BATCH]
-            r = post_until_acked(srv, robots[i], f"/v1/certificates/{cid}/evidence", {"tuples": batch}, 202, acks,
-                                 deadline)
-            if r is not None and r.status_code == 202:
-                with acks.lock:
-                    acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
-
-    threads = [threading.Thread(target=robot, args=(i,)) for i in certs]
+    threads = [threading.Thread(target=send_script, args=(srv, robots[i], i, certs[i], TUPLES, BATCH, acks, deadline))
+               for i in certs]
     for t in threads:
         t.start()
     kill_times: list[float] = []
