@@ -13,6 +13,7 @@ from pathlib import Path
 import httpx
 
 VERIROS = str(Path(sys.executable).with_name("veriros"))
+START_TIMEOUT_S = 120.0
 
 
 def free_port() -> int:
@@ -32,7 +33,6 @@ class LocalServer:
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = data_dir / "serve.log"
-        self.start_timeout_s = 30.0  # harnesses starting several servers at once on a busy machine raise it
 
     def start(self, *extra: str) -> "LocalServer":
         self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # serve refuses a directory others may write
@@ -41,7 +41,9 @@ class LocalServer:
                                       "--data-dir", str(self.data_dir), *extra],
                                      stdout=log, stderr=subprocess.STDOUT, env=self.env)
         log.close()
-        deadline = time.monotonic() + self.start_timeout_s
+        # Generous: on this 2-core machine under a loaded CI run, importing the server alone took 43 s of wall
+        # clock (2 s of CPU); a server that fails exits, and that is reported at once.
+        deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"veriros serve exited: {self.log_path.read_text()[-3000:]}")
@@ -52,7 +54,7 @@ class LocalServer:
                 pass
             time.sleep(0.1)
         self.stop()
-        raise RuntimeError(f"veriros serve did not answer /healthz within {self.start_timeout_s:.0f} s")
+        raise RuntimeError(f"veriros serve did not answer /healthz within {START_TIMEOUT_S:.0f} s")
 
     def cli(self, *args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
         return subprocess.run([VERIROS, *args], capture_output=True, text=True, timeout=timeout, env=self.env)

@@ -44,7 +44,6 @@ class Cluster:
         self.apis = [LocalServer(data_dir, self.env) for _ in range(apis)]
         for k, s in enumerate(self.apis):
             s.log_path = data_dir / f"serve-{k}.log"
-            s.start_timeout_s = 180.0  # several processes importing at once on two shared cores
         self.workers = [Worker(data_dir, self.env, f"worker-{k}") for k in range(workers)]
         self.rng = random.Random(seed)
         self.kills: list[str] = []
