@@ -155,11 +155,13 @@ class GroupCommitter:
 
 def _shared_error(exc: BaseException) -> BaseException:
     """A fresh exception per waiting request (one instance must not be raised in several threads)."""
-    from sqlalchemy.exc import InterfaceError, OperationalError, TimeoutError
+    from sqlalchemy.exc import InterfaceError, OperationalError, PendingRollbackError, TimeoutError
 
-    # Lock timeout, lost or refused connection, no pooled connection free in time: the database is unavailable
-    # for now (503 with Retry-After), nothing of the group was committed.
-    if isinstance(exc, (OperationalError, InterfaceError, TimeoutError, sqlite3.OperationalError)):
+    # Lock timeout, lost or refused connection (PendingRollbackError: lost inside the transaction, seen when the
+    # database was restarted under load), no pooled connection free in time: the database is unavailable for
+    # now (503 with Retry-After); a batch whose commit was lost is a duplicate when the client retries it.
+    if isinstance(exc, (OperationalError, InterfaceError, PendingRollbackError, TimeoutError,
+                        sqlite3.OperationalError)):
         orig = getattr(exc, "orig", None) or exc
         text = str(orig).strip()
         return StorageUnavailable(f"storage unavailable: {text.splitlines()[0] if text else type(orig).__name__}")
