@@ -226,6 +226,13 @@ class Setup:
         self.name = name
         self.db_url = db_url
         self.cluster = Cluster(data_dir, db_url, apis=apis, workers=1).start()
+        try:
+            self._prepare(server_pids)
+        except BaseException:
+            self.cluster.stop()
+            raise
+
+    def _prepare(self, server_pids: Any) -> None:
         self.meter = CpuMeter({
             "API processes": lambda: [s.proc.pid for s in self.cluster.apis if s.proc],
             "worker": lambda: [w.proc.pid for w in self.cluster.workers if w.proc],

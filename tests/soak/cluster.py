@@ -52,6 +52,14 @@ class Cluster:
     def start(self) -> "Cluster":
         """Start everything not running: on a new data directory the first API alone first (it migrates and
         creates the key), then the others at once (each takes seconds to import and open the database)."""
+        try:
+            self._start()
+        except BaseException:
+            self.stop()  # never leave processes behind a failed start
+            raise
+        return self
+
+    def _start(self) -> None:
         down = [s for s in self.apis if s.proc is None or s.proc.poll() is not None]
         if down and not (self.data_dir / "keys").exists():
             down.pop(0).start("--no-worker")
@@ -73,7 +81,6 @@ class Cluster:
             t.join()
         if failures:
             raise failures[0]
-        return self
 
     def kill(self) -> None:
         """SIGKILL a random process, an API process and a worker in turn (never the last API alive: clients
