@@ -4,6 +4,7 @@ that turn the ledger into run-independent facts (so a killed run can be compared
 from __future__ import annotations
 
 import json
+import random
 import threading
 import time
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ def robot_tokens(srv: Server, robot_ids: list[str]) -> dict[str, str]:
     from app.config import Settings
     from app.db import make_engine
 
-    engine = make_engine(Settings(data_dir=srv.data_dir).database_url)
+    engine = make_engine(Settings(data_dir=srv.data_dir, db_url=srv.env.get("VERIROS_DB_URL")).database_url)
     try:
         with Session(engine) as s:
             return {rid: create_token(s, "robot", rid)[0] for rid in robot_ids}
@@ -125,6 +126,57 @@ def post_until_acked(srv: Server, token: str, path: str, body: Any, ok: int, ack
     return None
 
 
+def admit_scripted(srv: Any, fleet: str, missions: int) -> dict[int, dict[str, Any]]:
+    """Admit missions 0..missions-1 (odd ones with a perception property); their certificates by mission."""
+    from tests.security.support import post_json
+
+    certs: dict[int, dict[str, Any]] = {}
+    with srv.client(fleet) as c:
+        for i in range(missions):
+            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
+            assert r.status_code == 201, r.text
+            certs[i] = r.json()["certificate"]
+    return certs
+
+
+def send_script(srv: Any, token: str, i: int, cert: dict[str, Any], n: int, batch: int, acks: Acks,
+                deadline: float) -> None:
+    """Robot i sends tuples 1..n of its script in batches, each retried until acknowledged (into `acks.tuples`)."""
+    cid = cert["id"]
+    tuples = script(i, cert, n)
+    for k in range(0, len(tuples), batch):
+        part = tuples[k:k + batch]
+        r = post_until_acked(srv, token, f"/v1/certificates/{cid}/evidence", {"tuples": part}, 202, acks, deadline)
+        if r is not None and r.status_code == 202:
+            with acks.lock:
+                acks.tuples.setdefault(cid, set()).update(t["seq"] for t in part)
+
+
+def admit_until(srv: Any, fleet: str, w: int, acks: Acks, stop: threading.Event, deadline: float) -> None:
+    """A fleet client admitting new missions one after the other until `stop`, each with its own
+    Idempotency-Key and retried like the bridge; the 201s go into `acks.certs` and `acks.jws`."""
+    n = 0
+    while not stop.is_set():
+        key = f"w{w}-{n}"
+        r = post_until_acked(srv, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks, deadline,
+                             headers={"Idempotency-Key": key})
+        if r is not None and r.status_code == 201:
+            cert = r.json()["certificate"]
+            with acks.lock:
+                acks.certs[key] = cert["id"]
+                acks.jws[cert["id"]] = cert["jws"]
+        n += 1
+
+
+def check_evidence(srv: Any, auditor: str, acks: Acks, mission_of: dict[str, str]) -> None:
+    """Every acknowledged tuple stored, none twice, in the robot's order."""
+    for cid, seqs in acks.tuples.items():
+        stored = evidence_seqs(srv, auditor, cid)
+        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
+        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
+        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+
+
 def entries(srv: Server, auditor: str) -> list[dict[str, Any]]:
     """Every ledger entry (JSON lines from the auditor endpoint), bodies parsed."""
     with srv.client(auditor) as c:
@@ -169,6 +221,29 @@ def wait_caught_up(srv: Server, auditor: str, cert_ids: list[str], timeout: floa
             assert time.monotonic() < deadline, f"worker did not catch up to {head}: " \
                                                 f"{min(s['evaluated_through'] for s in sts.values())}"
             time.sleep(0.1)
+
+
+def killer_by_progress(srv: Any, acks: Acks, total: int, kills: int, rng: random.Random,
+                       log: list[float]) -> None:
+    """SIGKILL when the acknowledged tuples pass 1/(kills+1), 2/(kills+1), ... of `total` (plus jitter), so
+    every kill lands while robots are sending, however fast the machine is."""
+    for n in range(1, kills + 1):
+        target = total * n / (kills + 1) + rng.uniform(0, total / (4 * (kills + 1)))
+        while True:
+            with acks.lock:
+                done = sum(len(v) for v in acks.tuples.values())
+            if done >= target:
+                break
+            time.sleep(0.01)
+        srv.kill()
+        log.append(time.monotonic())
+        time.sleep(rng.uniform(0.0, 0.3))
+        srv.start()
+
+
+def final_statuses(srv: Any, auditor: str, mission_of: dict[str, str]) -> dict[str, Any]:
+    statuses = wait_caught_up(srv, auditor, list(mission_of))
+    return {mission_of[cid]: (s["status"], s["reason"], s["property_id"]) for cid, s in statuses.items()}
 
 
 def evidence_seqs(srv: Server, auditor: str, cert_id: str) -> list[int]:

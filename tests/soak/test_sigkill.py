@@ -10,19 +10,19 @@ from pathlib import Path
 from typing import Any
 
 from tests.e2e.conftest import Server
-from tests.security.support import post_json
 from tests.soak.conftest import env_int
 from tests.soak.fleet import (
     Acks,
+    admit_scripted,
+    admit_until,
+    check_evidence,
     entries,
-    evidence_seqs,
+    final_statuses,
+    killer_by_progress,
     ledger_ok,
-    mission,
-    post_until_acked,
     robot_tokens,
-    script,
+    send_script,
     transitions_by_mission,
-    wait_caught_up,
 )
 
 KILLS = env_int("VERIROS_SOAK_KILLS", 3)
@@ -42,24 +42,6 @@ def killer(srv: Server, stop: threading.Event, kills: int, rng: random.Random, l
         srv.start()
 
 
-def killer_by_progress(srv: Server, acks: Acks, total: int, kills: int, rng: random.Random,
-                       log: list[float]) -> None:
-    """SIGKILL when the acknowledged tuples pass 1/(kills+1), 2/(kills+1), ... of `total` (plus jitter), so
-    every kill lands while robots are sending, however fast the machine is."""
-    for n in range(1, kills + 1):
-        target = total * n / (kills + 1) + rng.uniform(0, total / (4 * (kills + 1)))
-        while True:
-            with acks.lock:
-                done = sum(len(v) for v in acks.tuples.values())
-            if done >= target:
-                break
-            time.sleep(0.01)
-        srv.kill()
-        log.append(time.monotonic())
-        time.sleep(rng.uniform(0.0, 0.3))
-        srv.start()
-
-
 def cli_ledger_verify(srv: Server) -> None:
     out = srv.cli("ledger", "verify", "--data-dir", str(srv.data_dir))
     assert out.returncode == 0 and '"ok": true' in out.stdout, out.stdout + out.stderr
@@ -73,21 +55,8 @@ def test_sigkill_during_admissions_loses_no_201_and_duplicates_nothing(tmp_path:
         stop = threading.Event()
         deadline = time.monotonic() + 120
 
-        def admitter(w: int) -> None:
-            n = 0
-            while not stop.is_set():
-                key = f"w{w}-{n}"
-                r = post_until_acked(srv, fleet, "/v1/admissions", mission(1000 + w * 10000 + n), 201, acks,
-                                     deadline, headers={"Idempotency-Key": key})
-                if r is not None and r.status_code == 201:
-                    cert = r.json()["certificate"]
-                    with acks.lock:
-                        acks.certs[key] = cert["id"]
-                        acks.jws[cert["id"]] = cert["jws"]
-                n += 1
-
         kill_times: list[float] = []
-        workers = [threading.Thread(target=admitter, args=(w,)) for w in range(4)]
+        workers = [threading.Thread(target=admit_until, args=(srv, fleet, w, acks, stop, deadline)) for w in range(4)]
         for t in workers:
             t.start()
         killer(srv, threading.Event(), KILLS, random.Random(5), kill_times)
@@ -131,29 +100,14 @@ def run_fleet(srv: Server, kills: int,
     """Admit MISSIONS missions, then let one robot per mission send its script in batches (retrying like the
     bridge) while `kills` SIGKILLs hit the server. Returns statuses and transitions by mission."""
     fleet, auditor = srv.token("fleet"), srv.token("auditor")
-    certs: dict[int, dict[str, Any]] = {}
-    with srv.client(fleet) as c:
-        for i in range(MISSIONS):
-            r = post_json(c, "/v1/admissions", mission(i, probabilistic=i % 2 == 1))
-            assert r.status_code == 201, r.text
-            certs[i] = r.json()["certificate"]
+    certs = admit_scripted(srv, fleet, MISSIONS)
     by_robot = robot_tokens(srv, [f"soak-r{i}" for i in certs])
     robots = {i: by_robot[f"soak-r{i}"] for i in certs}
     acks = Acks()
     deadline = time.monotonic() + 300
 
-    def robot(i: int) -> None:
-        tuples = script(i, certs[i], TUPLES)
-        cid = certs[i]["id"]
-        for k in range(0, len(tuples), BATCH):
-            batch = tuples[k:k + BATCH]
-            r = post_until_acked(srv, robots[i], f"/v1/certificates/{cid}/evidence", {"tuples": batch}, 202, acks,
-                                 deadline)
-            if r is not None and r.status_code == 202:
-                with acks.lock:
-                    acks.tuples.setdefault(cid, set()).update(t["seq"] for t in batch)
-
-    threads = [threading.Thread(target=robot, args=(i,)) for i in certs]
+    threads = [threading.Thread(target=send_script, args=(srv, robots[i], i, certs[i], TUPLES, BATCH, acks, deadline))
+               for i in certs]
     for t in threads:
         t.start()
     kill_times: list[float] = []
@@ -164,17 +118,8 @@ def run_fleet(srv: Server, kills: int,
     assert len(kill_times) == kills
     mission_of = {c["id"]: f"soak-{i}" for i, c in certs.items()}
     final = final_statuses(srv, auditor, mission_of)
-    for cid, seqs in acks.tuples.items():
-        stored = evidence_seqs(srv, auditor, cid)
-        assert len(stored) == len(set(stored)), f"{mission_of[cid]}: a tuple stored twice"
-        assert seqs <= set(stored), f"{mission_of[cid]}: acknowledged tuples lost: {sorted(seqs - set(stored))[:10]}"
-        assert stored == sorted(stored), f"{mission_of[cid]}: evidence out of the robot's order"
+    check_evidence(srv, auditor, acks, mission_of)
     return final, transitions_by_mission(srv, auditor, mission_of), acks, auditor, mission_of
-
-
-def final_statuses(srv: Server, auditor: str, mission_of: dict[str, str]) -> dict[str, Any]:
-    statuses = wait_caught_up(srv, auditor, list(mission_of))
-    return {mission_of[cid]: (s["status"], s["reason"], s["property_id"]) for cid, s in statuses.items()}
 
 
 def test_sigkill_during_ingestion_keeps_every_202_and_the_statuses_of_an_uninterrupted_run(
