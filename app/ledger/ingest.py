@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
 import threading
 import uuid
 from collections.abc import Callable, Mapping
@@ -12,7 +11,8 @@ from typing import Any
 from sqlalchemy.engine import Connection, Engine
 
 from app.clock import SYSTEM, Clock
-from app.errors import Conflict, InternalError, StorageUnavailable
+from app.db import storage_unavailable
+from app.errors import Conflict, InternalError
 from app.ledger import repository as repo
 from app.ledger.evidence import PreparedTuple, with_actor, without_actor
 from app.ledger.facts import CertMeta
@@ -154,15 +154,13 @@ class GroupCommitter:
 
 
 def _shared_error(exc: BaseException) -> BaseException:
-    """A fresh exception per waiting request (one instance must not be raised in several threads)."""
-    from sqlalchemy.exc import InterfaceError, OperationalError, PendingRollbackError, TimeoutError
+    """A fresh exception per waiting request (one instance must not be raised in several threads).
 
-    # Lock timeout, lost or refused connection (PendingRollbackError: lost inside the transaction, seen when the
-    # database was restarted under load), no pooled connection free in time: the database is unavailable for
-    # now (503 with Retry-After); a batch whose commit was lost is a duplicate when the client retries it.
-    if isinstance(exc, (OperationalError, InterfaceError, PendingRollbackError, TimeoutError,
-                        sqlite3.OperationalError)):
-        orig = getattr(exc, "orig", None) or exc
-        text = str(orig).strip()
-        return StorageUnavailable(f"storage unavailable: {text.splitlines()[0] if text else type(orig).__name__}")
+    Lock timeout, a busy write lock, lost or refused connection (also lost inside the transaction, seen when
+    the database restarted under load), no pooled connection free in time, a read-only standby: the database
+    is unavailable for now (503 with Retry-After); a batch whose commit was lost is a duplicate when the client
+    retries it. Anything else is a bug (500 with an error id)."""
+    unavailable = storage_unavailable(exc)
+    if unavailable is not None:
+        return unavailable
     return InternalError(f"evidence commit failed: {type(exc).__name__}", error_id=uuid.uuid4().hex)
