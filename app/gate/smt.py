@@ -198,7 +198,7 @@ _REINTERRUPT_S = 0.005
 _BACKGROUND_FREE_CHARS = 1 << 20
 
 
-def _parse(text: str, want_core: bool) -> tuple[Answer, tuple[int, ...] | None]:
+def parse_output(text: str, want_core: bool) -> tuple[Answer, tuple[int, ...] | None]:
     """Z3's printed output → (answer, core).
 
     The first thing printed must be the check-sat answer: an `(error ...)` before it means Z3 skipped a
@@ -224,7 +224,7 @@ def _parse(text: str, want_core: bool) -> tuple[Answer, tuple[int, ...] | None]:
     return "unsat", tuple(core)
 
 
-def _slices(script: str) -> list[str]:
+def script_slices(script: str) -> list[str]:
     """The script cut at line ends into pieces of about _SLICE_CHARS (every line holds whole commands)."""
     out: list[str] = []
     start, n = 0, len(script)
@@ -322,14 +322,14 @@ def evaluate(script: str, *, timeout_ms: int, want_core: bool = False) -> tuple[
     output: list[str] = []
     cut_short = False
     try:
-        for part in _slices(script):
+        for part in script_slices(script):
             if time.perf_counter() >= deadline:
                 cut_short = True
                 break
             output.append(str(z3.Z3_eval_smtlib2_string(ctx.ref(), part)))
     except z3.Z3Exception as exc:
         # Z3 raises on an `(error ...)` line; the text holds what it printed up to and with the error, and
-        # _parse decides whether an answer came first.
+        # parse_output decides whether an answer came first.
         value = exc.value
         output.append(value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value))
         output.append("\n(error)\n")
@@ -342,7 +342,7 @@ def evaluate(script: str, *, timeout_ms: int, want_core: bool = False) -> tuple[
         return "unknown", None
     # A clean answer that lands just after the deadline is still Z3's answer; an interrupted check
     # prints `unknown`.
-    return _parse("".join(output), want_core)
+    return parse_output("".join(output), want_core)
 
 
 def _outcome(encoding: str, script: str, answer: Answer, core: tuple[int, ...] | None,

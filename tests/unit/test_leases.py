@@ -62,7 +62,8 @@ def engines(tmp_path: Path) -> tuple[object, object]:
 
 def test_a_standby_takes_over_after_a_wall_clock_step_back_within_one_lease_period(tmp_path: Path) -> None:
     engine, read = engines(tmp_path)
-    holder = PolicyWorker(engine, read, lease_s=10)  # type: ignore[arg-type]
+    holder_mono = Mono()
+    holder = PolicyWorker(engine, read, lease_s=10, clock=holder_mono)  # type: ignore[arg-type]
     assert holder.ensure_lease()
     # The holder stops renewing (hung or on a host that died); the standby's wall clock is 600 s behind.
     mono = Mono(offset_s=-600)
@@ -73,9 +74,10 @@ def test_a_standby_takes_over_after_a_wall_clock_step_back_within_one_lease_peri
     assert not standby.ensure_lease()  # not a whole lease period yet
     mono.t += 0.5
     assert standby.ensure_lease() and standby.has_lease()
-    # The old holder is fenced: its belief is on its own monotonic clock, its next renewal is refused.
-    holder._lease_until = 0.0
-    assert not holder.ensure_lease()
+    # The old holder is fenced: its belief is on its own monotonic clock; when that clock says renew (a third
+    # of the lease gone), the renewal is refused and it no longer believes it holds the lease.
+    holder_mono.t += 4
+    assert not holder.ensure_lease() and not holder.has_lease()
 
 
 def test_a_renewing_holder_is_never_taken_over(tmp_path: Path) -> None:

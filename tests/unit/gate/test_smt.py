@@ -140,12 +140,12 @@ def test_point_one_plus_point_two_fits_in_point_three_exactly() -> None:
 
 
 def test_numbers_are_exact_decimals_at_every_scale() -> None:
-    assert smt._lit(36, 1) == "3.6"
-    assert smt._lit(100, 1) == "10.0"
-    assert smt._lit(7, 0) == "7.0"
-    assert smt._lit(5, 7) == "0.0000005"
-    assert smt._lit(-24, 1) == "(- 2.4)"
-    assert smt._lit(0, 3) == "0.0"
+    assert smt.decimal_literal(36, 1) == "3.6"
+    assert smt.decimal_literal(100, 1) == "10.0"
+    assert smt.decimal_literal(7, 0) == "7.0"
+    assert smt.decimal_literal(5, 7) == "0.0000005"
+    assert smt.decimal_literal(-24, 1) == "(- 2.4)"
+    assert smt.decimal_literal(0, 3) == "0.0"
     # 18 significant digits just below 10^12, next to a tiny WCET
     js = JobSet.from_tuples([("big", "999999999999.999999", "0.000001", "1000000000000.000000"),
                              ("small", "0", "0.000001", "0.000001")])
@@ -216,7 +216,7 @@ def test_weird_ids_give_valid_standalone_scripts(feasible: bool) -> None:
 @settings(max_examples=300, deadline=None)
 @given(st.text(min_size=1, max_size=40))
 def test_id_comments_are_the_json_string_in_printable_ascii(job_id: str) -> None:
-    encoded = smt._id_comment(job_id)
+    encoded = smt.id_comment(job_id)
     assert json.loads(encoded) == job_id
     assert encoded.isascii() and encoded.isprintable()
 
@@ -343,7 +343,7 @@ def test_a_timeout_during_parsing_is_unknown() -> None:
     analysis = pdc.analyse(js)
     assert analysis.feasible
     out = witness.confirm_feasible(js, analysis, timeout_ms=1)
-    assert len(smt._slices(out.script)) > 1
+    assert len(smt.script_slices(out.script)) > 1
     assert out.answer == "unknown"
     assert [part["answer"] for part in out.parts] == ["unknown"] * len(out.parts)
     assert out.elapsed_ms < 2000
@@ -375,7 +375,7 @@ def test_errors_are_unknown_even_when_z3_goes_on_to_answer() -> None:
     ("satisfiable\n", False, ("unknown", None)),
 ])
 def test_parse_output(text: str, want_core: bool, expected: tuple[str, tuple[int, ...] | None]) -> None:
-    assert smt._parse(text, want_core) == expected
+    assert smt.parse_output(text, want_core) == expected
 
 
 def test_concurrent_checks_use_their_own_contexts() -> None:
