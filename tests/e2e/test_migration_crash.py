@@ -15,12 +15,17 @@ from pathlib import Path
 
 from app.db import upgrade
 
+# One child imports the app once, then forks a grandchild per kill point (importing per kill point was most
+# of this test's time). The grandchild runs the migration on its own file and is SIGKILLed when statement N+1
+# starts; the child reports each grandchild's wait status, one line per run.
 CHILD = r"""
 import os, signal, sys
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
-limit = int(sys.argv[2])
+from app.db import upgrade
+
+limit = 0
 count = 0
 
 @event.listens_for(Engine, "connect")
@@ -32,15 +37,36 @@ def _trace(dbapi_conn, _record):
             os.kill(os.getpid(), signal.SIGKILL)
     dbapi_conn.set_trace_callback(on_statement)
 
-from app.db import upgrade
-upgrade(sys.argv[1])
-print(count)
+url = sys.argv[1]
+for arg in sys.argv[2:]:
+    limit = int(arg)
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(read)
+        upgrade(url.format(limit))
+        os.write(write, str(count).encode())
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read) as r:
+        ran = r.read() or "-"
+    _, status = os.waitpid(pid, 0)
+    print(limit, os.waitstatus_to_exitcode(status), ran, flush=True)
 """
 
 
-def run_child(url: str, limit: int) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", CHILD, url, str(limit)], capture_output=True, text=True,
-                          timeout=60)
+def run_children(url: str, limits: list[int]) -> dict[int, tuple[int, str]]:
+    """Migrate `url.format(limit)` once per limit, each run killed when statement limit+1 starts:
+    {limit: (exit code, statements run or "-" if killed)}."""
+    out = subprocess.run([sys.executable, "-c", CHILD, url, *map(str, limits)], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    runs = {}
+    for line in out.stdout.splitlines():
+        limit, code, ran = line.split()
+        runs[int(limit)] = (int(code), ran)
+    assert sorted(runs) == sorted(limits), out.stderr[-2000:]
+    return runs
 
 
 def snapshot(db: Path) -> tuple[object, ...]:
@@ -57,17 +83,18 @@ def snapshot(db: Path) -> tuple[object, ...]:
 
 
 def test_a_kill_after_any_statement_of_the_first_migration_restarts_cleanly(tmp_path: Path) -> None:
-    ref = tmp_path / "ref.db"
-    full = run_child(f"sqlite:///{ref}", 10**9)
-    assert full.returncode == 0, full.stderr
-    statements = int(full.stdout.strip())
+    url = f"sqlite:///{tmp_path}/kill{{}}.db"
+    full = 10**9
+    code, ran = run_children(url, [full])[full]
+    assert code == 0
+    statements = int(ran)
     assert statements > 20  # the two migrations' DDL, triggers and seed rows, one by one
-    expected = snapshot(ref)
+    expected = snapshot(tmp_path / f"kill{full}.db")
 
+    runs = run_children(url, list(range(statements)))
     for limit in range(statements):
+        assert runs[limit] == (-signal.SIGKILL, "-"), limit
         db = tmp_path / f"kill{limit}.db"
-        killed = run_child(f"sqlite:///{db}", limit)
-        assert killed.returncode == -signal.SIGKILL, (limit, killed.stderr[-2000:])
         upgrade(f"sqlite:///{db}")  # the restart
         assert snapshot(db) == expected, f"killed before statement {limit + 1} of {statements}"
 

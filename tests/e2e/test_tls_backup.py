@@ -98,9 +98,18 @@ def test_tls_flags_are_checked(tmp_path: Path) -> None:
 
 
 def _statuses(srv: Server, token: str) -> dict[str, str]:
+    """Every certificate's status once the server's worker has applied the policy to the whole ledger: a
+    restored copy starts with evidence its worker has not seen yet (the load's tuples revoke a certificate
+    for its missing config binding), and comparing earlier compares how far two workers got."""
     with srv.client(token) as c:
-        certs = c.get("/v1/certificates").json()["certificates"]
-    return {x["id"]: x["status"] for x in certs}
+        head = c.get("/v1/ledger/head").json()["seq"]
+        ids = [x["id"] for x in c.get("/v1/certificates").json()["certificates"]]
+        deadline = time.monotonic() + 60
+        while True:
+            docs = [c.get(f"/v1/certificates/{i}/status").json() for i in ids]
+            if all(d["evaluated_through"] >= head for d in docs) or time.monotonic() > deadline:
+                return {i: d["status"] for i, d in zip(ids, docs)}
+            time.sleep(0.05)
 
 
 def test_restore_drill_backup_under_load(server: Server, tmp_path: Path) -> None:
@@ -144,19 +153,22 @@ def test_restore_drill_backup_under_load(server: Server, tmp_path: Path) -> None
     assert server.cli("restore", str(backup), "--data-dir", str(restored)).returncode == 1  # never over a CA
     check = server.cli("ledger", "verify", "--data-dir", str(restored))
     assert check.returncode == 0 and json.loads(check.stdout)["ok"] is True, check.stdout + check.stderr
+    in_backup = json.loads(check.stdout)["entries"]
     assert {p.name for p in (restored / "keys").glob("*.pem")} == {p.name for p in (server.data_dir / "keys").glob("*.pem")}
 
     live_entries = _entries(server, auditor)
     srv2 = Server(restored).start()
     try:
         auditor2 = srv2.token("auditor")  # the restored token table works too: a new token on the copy
+        # The backup is a consistent prefix of the live ledger, hash for hash. Past it the copy's worker appends
+        # its own decisions on evidence the live worker had not processed at the backup.
         restored_entries = _entries(srv2, auditor2)
-        assert 0 < len(restored_entries) <= len(live_entries)
-        assert restored_entries == live_entries[:len(restored_entries)]  # a consistent prefix, hash for hash
+        assert 0 < in_backup <= min(len(restored_entries), len(live_entries))
+        assert restored_entries[:in_backup] == live_entries[:in_backup]
         assert _statuses(srv2, auditor2) == _statuses(server, auditor)
         with srv2.client(fleet) as c:  # tokens from before the backup still authenticate on the copy
             assert c.get("/v1/certificates").status_code == 200
-        assert len([e for e in restored_entries if e["kind"] == "evidence"]) >= 1
+        assert len([e for e in restored_entries[:in_backup] if e["kind"] == "evidence"]) >= 1
         assert at_backup >= 20
         # The transparency log comes back under the same log key, and a monitor finds it whole: root, chain and
         # every status decision re-derived.
