@@ -24,13 +24,21 @@ from tests.e2e.conftest import Server
 MISSION = {"robot_id": "amr-1", "jobs": [{"id": "leg-1", "release": 0, "wcet": 1, "deadline": 10}]}
 
 
-@pytest.fixture
-def limited(tmp_path: Path) -> Iterator[Server]:
-    srv = Server(tmp_path / "ca").start("--head-timeout-s", "1", "--max-connections", "40")
+@pytest.fixture(scope="module")
+def limited(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One limited server for the module: the tests close their connections, and each reads only the log
+    lines written since it began (`log_since`), so a line one test caused never satisfies another's check."""
+    srv = Server(tmp_path_factory.mktemp("limited") / "ca").start("--head-timeout-s", "1", "--max-connections", "40")
     try:
         yield srv
     finally:
         srv.stop()
+
+
+def log_since(srv: Server, start: int) -> str:
+    with open(srv.log_path, "rb") as f:
+        f.seek(start)
+        return f.read().decode("utf-8", "replace")
 
 
 def connect(srv: Server) -> socket.socket:
@@ -62,6 +70,7 @@ def health_latency(srv: Server) -> float:
 
 
 def test_an_endless_url_or_header_is_cut_off_without_stalling_others(limited: Server) -> None:
+    log_start = limited.log_path.stat().st_size
     for head, status in ((b"GET /" + b"a" * 2_000_000, b"414"),
                          (b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: " + b"b" * 2_000_000, b"431")):
         s = connect(limited)
@@ -77,10 +86,11 @@ def test_an_endless_url_or_header_is_cut_off_without_stalling_others(limited: Se
         print(f"\n{status.decode()} after {took * 1000:.0f} ms; /healthz {health_latency(limited) * 1000:.0f} ms")
         assert took < 5
         assert health_latency(limited) < 2
-    assert "limit head_size" in limited.log_path.read_text()
+    assert "limit head_size" in log_since(limited, log_start)
 
 
 def test_idle_and_half_sent_connections_are_closed_after_the_head_timeout(limited: Server) -> None:
+    log_start = limited.log_path.stat().st_size
     idle, half = connect(limited), connect(limited)
     half.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
     started = time.monotonic()
@@ -89,7 +99,7 @@ def test_idle_and_half_sent_connections_are_closed_after_the_head_timeout(limite
     assert time.monotonic() - started < 5
     idle.close()
     half.close()
-    log = limited.log_path.read_text()
+    log = log_since(limited, log_start)
     assert "limit idle_timeout" in log and "limit head_timeout" in log
 
 
@@ -117,6 +127,7 @@ def test_a_half_sent_body_is_closed_after_the_body_idle_timeout_without_a_500(tm
 
 
 def test_connections_over_the_cap_get_503_and_are_logged(limited: Server) -> None:
+    log_start = limited.log_path.stat().st_size
     held = [connect(limited) for _ in range(45)]
     try:
         refused = 0
@@ -130,7 +141,7 @@ def test_connections_over_the_cap_get_503_and_are_logged(limited: Server) -> Non
     finally:
         for s in held:
             s.close()
-    assert "limit connections" in limited.log_path.read_text()
+    assert "limit connections" in log_since(limited, log_start)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         try:

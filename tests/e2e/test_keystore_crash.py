@@ -1,8 +1,9 @@
 """SIGKILL of a key-store writer at every file-system step (first start and rotation): the next start
 recovers or refuses with a clear message, and no temporary file holding key material is left behind.
 
-The child process counts the calls that change the key directory (open, write, fsync, rename, unlink,
-mkdir, chmod) and SIGKILLs itself just before call N, for every N up to the number a full run makes.
+Each run (a fork of one child, `tests/support/killpoints.py`) counts the calls that change the key directory
+(open, write, fsync, rename, unlink, mkdir, chmod) and SIGKILLs itself just before call N, for every N up to
+the number a full run makes.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,42 +23,40 @@ import pytest
 from app.certs.jws import TYP_LEDGER_HEAD, sign, verify_jws
 from app.certs.keys import KeyStore
 from tests.e2e.conftest import VERIROS, Server, free_port
+from tests.support.killpoints import fork_each
 
 CHILD = r"""
-import os, signal, sys
+import os, signal
 from pathlib import Path
 
-limit = int(sys.argv[3])
+from app.certs.keys import KeyStore
+
 count = 0
 
-def counted(fn):
-    def wrapper(*a, **kw):
-        global count
-        count += 1
-        if count > limit:
-            os.kill(os.getpid(), signal.SIGKILL)
-        return fn(*a, **kw)
-    return wrapper
+def run(limit):
+    def counted(fn):
+        def wrapper(*a, **kw):
+            global count
+            count += 1
+            if count > limit:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return fn(*a, **kw)
+        return wrapper
 
-from app.certs.keys import KeyStore
-ks = KeyStore(Path(sys.argv[1]))
-if sys.argv[2] == "rotate":
-    ks.ensure()
-for name in ("open", "write", "fsync", "replace", "rename", "unlink", "mkdir", "chmod", "fchmod"):
-    setattr(os, name, counted(getattr(os, name)))
-Path.unlink = counted(Path.unlink)
-Path.mkdir = counted(Path.mkdir)
-if sys.argv[2] == "rotate":
-    ks.rotate()
-else:
-    ks.ensure()
-print(count)
+    data, what = Path(ARGS[0].format(limit)), ARGS[1]
+    ks = KeyStore(data)
+    if what == "rotate":
+        ks.ensure()
+    for name in ("open", "write", "fsync", "replace", "rename", "unlink", "mkdir", "chmod", "fchmod"):
+        setattr(os, name, counted(getattr(os, name)))
+    Path.unlink = counted(Path.unlink)
+    Path.mkdir = counted(Path.mkdir)
+    if what == "rotate":
+        ks.rotate()
+    else:
+        ks.ensure()
+    return count
 """
-
-
-def run_child(data: Path, what: str, limit: int) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", CHILD, str(data), what, str(limit)], capture_output=True,
-                          text=True, timeout=60)
 
 
 def stray_key_material(keys: Path) -> list[str]:
@@ -69,17 +67,22 @@ def stray_key_material(keys: Path) -> list[str]:
 
 @pytest.mark.parametrize("what", ["first-start", "rotate"])
 def test_a_kill_at_any_step_leaves_a_key_store_that_starts(tmp_path: Path, what: str) -> None:
-    full = run_child(tmp_path / "full", what, 10**9)
-    assert full.returncode == 0, full.stderr
-    steps = int(full.stdout.strip())
+    full = 10**9
+    code, ran = fork_each(CHILD, [full], str(tmp_path / "kill{}"), what)[full]
+    assert code == 0
+    steps = int(ran)
     assert steps >= 8
+    before: dict[int, str] = {}
+    old_tokens: dict[int, str] = {}
+    if what == "rotate":  # the key that signed before each rotation, made by an uninterrupted start
+        for limit in range(steps):
+            data = tmp_path / f"kill{limit}"
+            before[limit] = KeyStore(data).ensure()
+            old_tokens[limit] = sign({"seq": 1, "hash": "0" * 64}, typ=TYP_LEDGER_HEAD, keystore=KeyStore(data))
+    runs = fork_each(CHILD, list(range(steps)), str(tmp_path / "kill{}"), what)
     for limit in range(steps):
         data = tmp_path / f"kill{limit}"
-        if what == "rotate":  # the key that signed before the rotation, made by an uninterrupted start
-            before = KeyStore(data).ensure()
-            old_token = sign({"seq": 1, "hash": "0" * 64}, typ=TYP_LEDGER_HEAD, keystore=KeyStore(data))
-        killed = run_child(data, what, limit)
-        assert killed.returncode == -signal.SIGKILL, (limit, killed.stderr[-2000:])
+        assert runs[limit] == (-signal.SIGKILL, "-"), limit
         restarted = KeyStore(data)
         kid = restarted.ensure()  # recovers: never a refusal after a crash of our own writer
         assert stray_key_material(data / "keys") == [], f"killed at step {limit + 1} of {steps}"
@@ -87,8 +90,8 @@ def test_a_kill_at_any_step_leaves_a_key_store_that_starts(tmp_path: Path, what:
         jwks = restarted.jwks()
         assert kid in {k["kid"] for k in jwks["keys"]}
         if what == "rotate":
-            assert before in {k["kid"] for k in jwks["keys"]}
-            assert verify_jws(old_token, jwks, typ=TYP_LEDGER_HEAD)["seq"] == 1
+            assert before[limit] in {k["kid"] for k in jwks["keys"]}
+            assert verify_jws(old_tokens[limit], jwks, typ=TYP_LEDGER_HEAD)["seq"] == 1
         token = sign({"seq": 2, "hash": "1" * 64}, typ=TYP_LEDGER_HEAD, keystore=restarted)
         assert verify_jws(token, jwks, typ=TYP_LEDGER_HEAD)["seq"] == 2
         # and the CLI's rotation works on it afterwards

@@ -15,6 +15,7 @@ import pytest
 from app.localserver import VERIROS
 from tests.e2e.conftest import Server
 from tests.support import CASES
+from tests.support.cli import run_cli
 
 
 @pytest.fixture
@@ -42,12 +43,12 @@ def fleet_file(server: Server, tmp_path: Path) -> Path:
 
 
 def test_version_and_exit_codes_in_help() -> None:
-    out = subprocess.run([VERIROS, "--version"], capture_output=True, text=True)
+    out = subprocess.run([VERIROS, "--version"], capture_output=True, text=True)  # the installed console script
     assert out.returncode == 0 and out.stdout.startswith("veriros ")
-    helped = subprocess.run([VERIROS, "--help"], capture_output=True, text=True).stdout
+    helped = run_cli("--help").stdout
     for line in ("3  rejected admission", "4  verification failed", "5  verified, but revoked or expired"):
         assert line in helped
-    assert subprocess.run([VERIROS, "cert", "frobnicate"], capture_output=True, text=True).returncode == 2
+    assert run_cli("cert", "frobnicate").returncode == 2
 
 
 def test_admit_json_out_verify_check_status_revoke(server: Server, fleet_file: Path, tmp_path: Path) -> None:
@@ -127,13 +128,11 @@ def test_remote_ledger_commands(server: Server, tmp_path: Path) -> None:
     assert server.cli("admit", str(write(tmp_path / "a.json", CASES["A"]["request"])), "--server", server.url,
                       "--token", fleet).returncode == 0
     env_run = {**os.environ, "VERIROS_TOKEN_FILE": str(auditor), "VERIROS_SERVER": server.url}
-    head = subprocess.run([VERIROS, "ledger", "head", "--json"], capture_output=True, text=True, env=env_run)
+    head = run_cli("ledger", "head", "--json", env=env_run)
     assert head.returncode == 0 and json.loads(head.stdout)["seq"] == 1, head.stderr
-    entries = subprocess.run([VERIROS, "ledger", "entries", "--from", "1"], capture_output=True, text=True,
-                             env=env_run)
+    entries = run_cli("ledger", "entries", "--from", "1", env=env_run)
     assert entries.returncode == 0 and json.loads(entries.stdout.splitlines()[0])["kind"] == "admission"
-    ver = subprocess.run([VERIROS, "ledger", "verify", "--server", server.url, "--json"], capture_output=True,
-                         text=True, env=env_run)
+    ver = run_cli("ledger", "verify", "--server", server.url, "--json", env=env_run)
     assert ver.returncode == 0 and json.loads(ver.stdout)["ok"] is True
     denied = server.cli("ledger", "head", "--server", server.url, "--token", fleet)
     assert denied.returncode == 1 and "403" in denied.stderr
@@ -162,14 +161,14 @@ def test_init_and_commands_refuse_a_directory_without_a_database(tmp_path: Path)
     typo = tmp_path / "caa"
     for args in (["keys", "rotate"], ["token", "create", "--role", "fleet"], ["token", "list"],
                  ["ledger", "verify"], ["backup", "--out", str(tmp_path / "b.tgz")]):
-        out = subprocess.run([VERIROS, *args, "--data-dir", str(typo)], capture_output=True, text=True)
+        out = run_cli(*args, "--data-dir", str(typo))
         assert out.returncode == 1 and "no database in" in out.stderr and str(typo) in out.stderr, (args, out.stderr)
         assert not typo.exists(), args
     ca = tmp_path / "ca"
-    init = subprocess.run([VERIROS, "init", "--data-dir", str(ca)], capture_output=True, text=True)
+    init = run_cli("init", "--data-dir", str(ca))
     assert init.returncode == 0 and (ca / "veriros.db").exists() and list((ca / "keys").glob("*.pem"))
-    assert subprocess.run([VERIROS, "init", "--data-dir", str(ca)], capture_output=True, text=True).returncode == 1
-    assert subprocess.run([VERIROS, "keys", "rotate", "--data-dir", str(ca)], capture_output=True).returncode == 0
+    assert run_cli("init", "--data-dir", str(ca)).returncode == 1
+    assert run_cli("keys", "rotate", "--data-dir", str(ca)).returncode == 0
 
 
 def test_bad_settings_stop_with_one_line(tmp_path: Path) -> None:
