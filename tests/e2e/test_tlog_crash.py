@@ -22,6 +22,7 @@ from app.transparency.checkpoint import Checkpoint, open_checkpoint
 from app.transparency.note import Verifier, open_note
 from app.transparency.tiles import decode_bundle, encode_index
 from tests.e2e.conftest import VERIROS, Server, free_port
+from tests.support.cli import run_cli
 
 BATCH = 50
 
@@ -85,8 +86,7 @@ def test_sigkill_between_append_and_checkpoint(tmp_path: Path) -> None:
     log_key = boot.cli("log", "key", "--data-dir", str(ca_dir))
     assert log_key.returncode == 0, log_key.stderr
     vkey = log_key.stdout.strip()
-    witness_key = subprocess.run([VERIROS, "witness", "key", "--data-dir", str(w_dir)], capture_output=True,
-                                 text=True, timeout=60, check=True).stdout.strip()
+    witness_key = run_cli("witness", "key", "--data-dir", str(w_dir)).stdout.strip()
     w_port = free_port()
     w_log = open(tmp_path / "witness.log", "ab")
     witness = subprocess.Popen([VERIROS, "witness", "serve", "--data-dir", str(w_dir), "--port", str(w_port),

@@ -24,6 +24,7 @@ from cryptography.x509.oid import NameOID
 from app.localserver import VERIROS, free_port
 from tests.e2e.conftest import Server
 from tests.support import CASES
+from tests.support.cli import run_cli
 
 
 @pytest.fixture
@@ -58,7 +59,7 @@ def self_signed(tmp: Path) -> tuple[Path, Path]:
 def test_serve_over_tls_with_a_real_tls_client(tmp_path: Path) -> None:
     cert, key = self_signed(tmp_path)
     data = tmp_path / "ca"
-    assert subprocess.run([VERIROS, "init", "--data-dir", str(data)], capture_output=True).returncode == 0
+    assert run_cli("init", "--data-dir", str(data)).returncode == 0
     port = free_port()
     log = open(tmp_path / "serve.log", "wb")
     proc = subprocess.Popen([VERIROS, "serve", "--data-dir", str(data), "--port", str(port),
@@ -83,8 +84,7 @@ def test_serve_over_tls_with_a_real_tls_client(tmp_path: Path) -> None:
             raise AssertionError("an untrusted self-signed certificate was accepted")
         except httpx.ConnectError as exc:
             assert "CERTIFICATE_VERIFY_FAILED" in str(exc)
-        plain = subprocess.run([VERIROS, "revocations", "--server", url, "--cacert", str(cert), "--json"],
-                               capture_output=True, text=True, timeout=60)
+        plain = run_cli("revocations", "--server", url, "--cacert", str(cert), "--json")
         assert plain.returncode == 0 and json.loads(plain.stdout)["revocations"] == [], plain.stderr
     finally:
         proc.terminate()

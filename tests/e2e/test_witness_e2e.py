@@ -20,6 +20,7 @@ import pytest
 from app.transparency.checkpoint import open_checkpoint
 from app.transparency.note import Verifier
 from tests.e2e.conftest import VERIROS, Server, free_port
+from tests.support.cli import run_cli
 
 
 class WitnessProcess:
@@ -27,8 +28,8 @@ class WitnessProcess:
 
     def __init__(self, data_dir: Path, log_key: str) -> None:
         self.data_dir = data_dir
-        out = subprocess.run([VERIROS, "witness", "key", "--data-dir", str(data_dir)], capture_output=True, text=True,
-                             timeout=60, check=True)
+        out = run_cli("witness", "key", "--data-dir", str(data_dir))
+        assert out.returncode == 0, out.stderr
         self.vkey = out.stdout.strip()
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -64,9 +65,9 @@ class WitnessProcess:
 
 def prepare_ca(data_dir: Path) -> str:
     """A CA data directory with its database and log key; returns the log's verifier key."""
-    subprocess.run([VERIROS, "init", "--data-dir", str(data_dir)], capture_output=True, timeout=60, check=True)
-    out = subprocess.run([VERIROS, "log", "key", "--data-dir", str(data_dir)], capture_output=True, text=True,
-                         timeout=60, check=True)
+    assert run_cli("init", "--data-dir", str(data_dir)).returncode == 0
+    out = run_cli("log", "key", "--data-dir", str(data_dir))
+    assert out.returncode == 0, out.stderr
     return out.stdout.strip()
 
 
