@@ -1,5 +1,5 @@
 """A `veriros worker` killed with SIGKILL holds a 10 s lease; its replacement on the same host takes over at
-once (the holder is a dead process), so evidence is evaluated promptly instead of 6-9 s late."""
+once (the holder is a dead process), so evidence is evaluated promptly instead of after a lease period."""
 
 from __future__ import annotations
 
@@ -17,9 +17,10 @@ def test_a_killed_worker_is_replaced_without_waiting_out_its_lease(tmp_path: Pat
     srv = Server(tmp_path / "ca").start("--no-worker")
     procs: list[subprocess.Popen[bytes]] = []
 
-    def worker() -> subprocess.Popen[bytes]:
-        p = subprocess.Popen([VERIROS, "worker", "--data-dir", str(srv.data_dir)], stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
+    def worker(name: str) -> subprocess.Popen[bytes]:
+        with open(tmp_path / f"{name}.log", "wb") as log:
+            p = subprocess.Popen([VERIROS, "worker", "--data-dir", str(srv.data_dir)], stdout=log,
+                                 stderr=subprocess.STDOUT)
         procs.append(p)
         return p
 
@@ -48,15 +49,19 @@ def test_a_killed_worker_is_replaced_without_waiting_out_its_lease(tmp_path: Pat
                     assert time.monotonic() - started < 30, st
                     time.sleep(0.05)
 
-            first = worker()
+            first = worker("first")
             evaluated_after(send(1))  # the first worker holds the lease now
             first.send_signal(signal.SIGKILL)
             first.wait(30)
             head = send(2)
-            worker()  # its replacement: the old lease still has 6.7-10 s to run (renewed every 3.3 s)
-            took, st = evaluated_after(head)
+            worker("replacement")  # the old lease still has 6.7-10 s to run (renewed every 3.3 s)
+            _, st = evaluated_after(head)
             assert st["status"] == "degraded"
-            assert took < 6.5, f"evaluation took {took:.1f} s after the restart"
+            # How it took over, not how long it took (its start-up alone can outlast the lease on a loaded
+            # machine): a holder judged dead is replaced at once; otherwise it waits a whole lease period.
+            log = (tmp_path / "replacement.log").read_text()
+            assert "is a dead process on this host; taking over" in log, log
+            assert "has not renewed" not in log, log
     finally:
         for p in procs:
             if p.poll() is None:
