@@ -4,7 +4,10 @@ status, token id, certificate id; never a secret or a body), and who did what in
 from __future__ import annotations
 
 import json
+import sqlite3
+import time
 from collections.abc import Iterator
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +23,23 @@ def server(tmp_path: Path) -> Iterator[Server]:
     """A fresh server per test: these tests count certificates, ledger entries and log lines from zero."""
     srv = Server(tmp_path / "ca").start()
     try:
+        wait_for_worker_lease(srv)
         yield srv
     finally:
         srv.stop()
+
+
+def wait_for_worker_lease(srv: Server) -> None:
+    """Until the server's worker child holds its lease, so /readyz is ready: `veriros serve` answers before
+    the child has started. Read from the database, since a probe over HTTP would be an access line itself."""
+    deadline = time.monotonic() + 60
+    while True:
+        with closing(sqlite3.connect(f"file:{srv.data_dir / 'veriros.db'}?mode=ro", uri=True)) as c:
+            holder, until = c.execute("SELECT holder, lease_until FROM policy_worker WHERE id = 1").fetchone()
+        if holder is not None and until >= time.time():
+            return
+        assert time.monotonic() < deadline, "the worker did not take its lease"
+        time.sleep(0.05)
 
 
 def token_id(token: str) -> str:
