@@ -53,8 +53,14 @@ def test_a_parser_built_after_an_earlier_one_was_freed_gets_its_own_log_group() 
 
     from app.cli import build_parser
 
-    for _ in range(50):
-        parser = build_parser()
-        assert parser.parse_args(["log", "key", "--data-dir", "d"]).log_cmd == "key"
-        del parser
-        gc.collect()
+    # Collections scan only what the loop makes: after the rest of the suite, 50 full collections of the
+    # session's heap took minutes.
+    gc.freeze()
+    try:
+        for _ in range(50):
+            parser = build_parser()
+            assert parser.parse_args(["log", "key", "--data-dir", "d"]).log_cmd == "key"
+            del parser
+            gc.collect()
+    finally:
+        gc.unfreeze()
