@@ -1,26 +1,28 @@
 """SIGKILL during the first migration, after every single SQL statement: a restart always ends in the same,
 complete schema (tables, triggers, seed rows, version), never in `table ... already exists`.
 
-The child process counts the statements SQLite executes (sqlite3's trace callback fires as each one starts)
-and kills itself with SIGKILL when statement N+1 starts, so statements 1..N ran and nothing after them did.
+Each run (a fork of one child, `tests/support/killpoints.py`) counts the statements SQLite executes (sqlite3's
+trace callback fires as each one starts) and kills itself with SIGKILL when statement N+1 starts, so
+statements 1..N ran and nothing after them did.
 """
 
 from __future__ import annotations
 
 import signal
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 from app.db import upgrade
+from tests.support.killpoints import fork_each
 
 CHILD = r"""
-import os, signal, sys
+import os, signal
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
-limit = int(sys.argv[2])
+from app.db import upgrade
+
+limit = 0
 count = 0
 
 @event.listens_for(Engine, "connect")
@@ -32,15 +34,12 @@ def _trace(dbapi_conn, _record):
             os.kill(os.getpid(), signal.SIGKILL)
     dbapi_conn.set_trace_callback(on_statement)
 
-from app.db import upgrade
-upgrade(sys.argv[1])
-print(count)
+def run(n):
+    global limit
+    limit = n
+    upgrade(ARGS[0].format(n))
+    return count
 """
-
-
-def run_child(url: str, limit: int) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", CHILD, url, str(limit)], capture_output=True, text=True,
-                          timeout=60)
 
 
 def snapshot(db: Path) -> tuple[object, ...]:
@@ -57,17 +56,18 @@ def snapshot(db: Path) -> tuple[object, ...]:
 
 
 def test_a_kill_after_any_statement_of_the_first_migration_restarts_cleanly(tmp_path: Path) -> None:
-    ref = tmp_path / "ref.db"
-    full = run_child(f"sqlite:///{ref}", 10**9)
-    assert full.returncode == 0, full.stderr
-    statements = int(full.stdout.strip())
+    url = f"sqlite:///{tmp_path}/kill{{}}.db"
+    full = 10**9
+    code, ran = fork_each(CHILD, [full], url)[full]
+    assert code == 0
+    statements = int(ran)
     assert statements > 20  # the two migrations' DDL, triggers and seed rows, one by one
-    expected = snapshot(ref)
+    expected = snapshot(tmp_path / f"kill{full}.db")
 
+    runs = fork_each(CHILD, list(range(statements)), url)
     for limit in range(statements):
+        assert runs[limit] == (-signal.SIGKILL, "-"), limit
         db = tmp_path / f"kill{limit}.db"
-        killed = run_child(f"sqlite:///{db}", limit)
-        assert killed.returncode == -signal.SIGKILL, (limit, killed.stderr[-2000:])
         upgrade(f"sqlite:///{db}")  # the restart
         assert snapshot(db) == expected, f"killed before statement {limit + 1} of {statements}"
 
