@@ -193,7 +193,9 @@ def test_a_witness_refuses_a_forked_tree(setup: tuple[Path, str, WitnessProcess]
         n3 = admit(fork, 3)  # larger than the original, so the witness must check a proof
         assert n3 > n2
         wait_for("the fork's refusal", lambda: any(s == 422 for s, _ in witness.refusals()))
-        assert served(fork, log_key, witness) == (n3, False)
+        # each admission is a decision, checkpointed promptly: the fork may publish (refused) sizes on the way
+        wait_for("the fork's uncosigned checkpoint of its whole tree",
+                 lambda: served(fork, log_key, witness) == (n3, False), show=lambda: served(fork, log_key, witness))
         assert refusal_count(fork) >= 1
     finally:
         fork.stop()
