@@ -51,10 +51,10 @@ def _check_target_url(source: str, target: str) -> None:
     from sqlalchemy.exc import ArgumentError
 
     try:
-        u = make_url(target)
-    except ArgumentError:
-        raise CommandError(f"--to-db-url {target!r} is not a database URL (postgresql+psycopg://USER@HOST/DB)",
-                           2) from None
+        u = make_url(target)  # ValueError for a malformed port
+    except (ArgumentError, ValueError):
+        # Not echoed: a malformed URL may still hold a password.
+        raise CommandError("--to-db-url is not a database URL (postgresql+psycopg://USER@HOST/DB)", 2) from None
     if u.drivername.startswith("sqlite"):
         if not u.database or u.database == ":memory:":
             raise CommandError("--to-db-url: an in-memory database would vanish with this command", 2)
@@ -161,18 +161,6 @@ def _advance_sequences(conn: Any, table: Any) -> None:
                               "false)"), {"s": seq})
 
 
-def _verify(url: str) -> tuple[dict[str, Any], Any]:
-    from app.db import make_engine
-    from app.ledger import repository
-
-    engine = make_engine(url, begin="DEFERRED")
-    try:
-        with engine.connect() as conn:
-            return repository.verify(conn).to_dict(), repository.head(conn)
-    finally:
-        engine.dispose()
-
-
 def copy_database(source: str, target: str) -> dict[str, Any]:
     """Migrate `target`, refuse it unless empty, copy `source` into it, verify; the report as a dict."""
     from sqlalchemy.exc import DBAPIError, OperationalError
@@ -204,19 +192,42 @@ def copy_database(source: str, target: str) -> dict[str, Any]:
                 with src.begin():  # one read snapshot of the source for every table
                     _refuse_non_empty(dst, seeds, target)
                     copied = _copy_tables(src, dst, seeds)
+                    # Checked before COMMIT, against the same source snapshot: a copy that does not verify is
+                    # rolled back, so the target is never left holding a ledger known to be bad.
+                    report = _check_copy(src, dst, copied, target)
+                    if not report["ok"]:
+                        raise _CopyRejected(report)
+        except _CopyRejected as rejected:
+            return rejected.report
         except DBAPIError as exc:
             raise CommandError(f"copy into {_shown(target)} failed and was rolled back (the target is as empty as "
                                f"before): {str(exc.orig).strip().splitlines()[0]}") from None
         finally:
             src_engine.dispose()
-        with dst_engine.connect() as conn:
-            stored = _counts(conn, list(copied))
     finally:
         dst_engine.dispose()
-    want, want_head = _verify(source)
-    got, got_head = _verify(target)
-    same = stored == copied and (got_head.seq, got_head.hash) == (want_head.seq, want_head.hash)
-    return {"ok": bool(got["ok"]) and same, "target": _shown(target), "tables": copied,
+    return report
+
+
+class _CopyRejected(Exception):
+    """The copy did not verify: roll it back and report why."""
+
+    def __init__(self, report: dict[str, Any]) -> None:
+        super().__init__("copy rejected")
+        self.report = report
+
+
+def _check_copy(src: Any, dst: Any, copied: dict[str, int], target: str) -> dict[str, Any]:
+    """The copy's whole chain recomputed, its head and every table's row count compared with the source's."""
+    from app.ledger import repository
+
+    got = repository.verify(dst).to_dict()
+    want_head, got_head = repository.head(src), repository.head(dst)
+    tables = list(copied)
+    source_counts, copy_counts = _counts(src, tables), _counts(dst, tables)
+    same = source_counts == copy_counts and (got_head.seq, got_head.hash) == (want_head.seq, want_head.hash)
+    return {"ok": bool(got["ok"]) and same, "target": _shown(target), "tables": copy_counts,
+            "source_tables": source_counts, "kept": bool(got["ok"]) and same,
             "ledger": {"entries": got["entries"], "head_seq": got_head.seq, "head_hash": got_head.hash,
                        "verify": got, "source_head_seq": want_head.seq, "same_head_as_source": same}}
 
@@ -232,7 +243,8 @@ def cmd_db_copy(args: argparse.Namespace) -> int:
     if not report["ok"]:
         why = (f"ledger chain broken at seq {led['verify']['first_bad_seq']}" if not led["verify"]["ok"]
                else "the copy's head or row counts differ from the source's")
-        print(f"veriros: copied into {report['target']}, but the check FAILED: {why}", file=sys.stderr)
+        print(f"veriros: the copy into {report['target']} failed its check and was rolled back (the target is "
+              f"as empty as before): check FAILED: {why}", file=sys.stderr)
         return EXIT_VERIFY_FAILED
     rows = sum(report["tables"].values())
     print(f"copied {rows} rows in {len(report['tables'])} tables into {report['target']}; ledger verified on the "

@@ -133,15 +133,18 @@ def test_refusals_are_one_line_with_exit_codes(used_ca: dict[str, Any], tmp_path
         (copy(srv, f"sqlite:///{srv.data_dir / 'veriros.db'}"), 2, "names the source database itself"),
         (copy(srv, "mysql://root@127.0.0.1/x"), 2, "unsupported database 'mysql'"),
         (copy(srv, "not a url"), 2, "is not a database URL"),
+        (copy(srv, "veriros:s3cret@db/x"), 2, "is not a database URL"),
+        (copy(srv, "postgresql+psycopg://veriros:s3cret@db:54x/x"), 2, "is not a database URL"),
         (srv.cli("db", "copy", "--data-dir", str(tmp_path / "nowhere"), "--to-db-url", f"sqlite:///{tmp_path}/x.db"),
          1, "no database in"),
     ]
     for out, code, text in cases:
         assert (out.returncode, out.stderr.count("\n")) == (code, 1) and text in out.stderr, out.stderr
+        assert "s3cret" not in out.stderr
     assert not (tmp_path / "x.db").exists()
 
 
-def test_a_source_whose_chain_is_broken_is_copied_but_fails_the_check(used_ca: dict[str, Any],
+def test_a_source_whose_chain_is_broken_fails_the_check_and_nothing_is_kept(used_ca: dict[str, Any],
                                                                       tmp_path: Path) -> None:
     """The copy is checked, not trusted: an entry rewritten in the source (its stored hash no longer covers its
     body, the links intact, so the insert trigger lets it through) makes the command exit 4 naming the seq."""
@@ -158,4 +161,7 @@ def test_a_source_whose_chain_is_broken_is_copied_but_fails_the_check(used_ca: d
                           f"sqlite:///{tmp_path / 'copy.db'}", "--json"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 4, out.stderr
     assert json.loads(out.stdout)["ledger"]["verify"]["first_bad_seq"] == 7
-    assert "check FAILED: ledger chain broken at seq 7" in out.stderr
+    assert "check FAILED: ledger chain broken at seq 7" in out.stderr and "rolled back" in out.stderr
+    kept = sqlite3.connect(tmp_path / "copy.db")  # nothing of the bad copy was committed
+    assert kept.execute("SELECT COUNT(*) FROM ledger_entries").fetchone() == (0,)
+    kept.close()
