@@ -223,18 +223,29 @@ def wait_caught_up(srv: Server, auditor: str, cert_ids: list[str], timeout: floa
             time.sleep(0.1)
 
 
+# A fault run whose service never comes back must fail, not spin: the robots give up long before this.
+PROGRESS_DEADLINE_S = 900.0
+
+
+def wait_acked(acks: Acks, goal: float, what: str, deadline_s: float = PROGRESS_DEADLINE_S) -> None:
+    """Wait until `goal` tuples were acknowledged; fail (naming `what`) if that takes longer than `deadline_s`."""
+    deadline = time.monotonic() + deadline_s
+    while True:
+        with acks.lock:
+            done = sum(len(v) for v in acks.tuples.values())
+        if done >= goal:
+            return
+        assert time.monotonic() < deadline, f"{what}: only {done} of {goal:.0f} tuples acknowledged in {deadline_s:.0f} s"
+        time.sleep(0.01)
+
+
 def killer_by_progress(srv: Any, acks: Acks, total: int, kills: int, rng: random.Random,
                        log: list[float]) -> None:
     """SIGKILL when the acknowledged tuples pass 1/(kills+1), 2/(kills+1), ... of `total` (plus jitter), so
     every kill lands while robots are sending, however fast the machine is."""
     for n in range(1, kills + 1):
         target = total * n / (kills + 1) + rng.uniform(0, total / (4 * (kills + 1)))
-        while True:
-            with acks.lock:
-                done = sum(len(v) for v in acks.tuples.values())
-            if done >= target:
-                break
-            time.sleep(0.01)
+        wait_acked(acks, target, f"before kill {n}")
         srv.kill()
         log.append(time.monotonic())
         time.sleep(rng.uniform(0.0, 0.3))

@@ -33,6 +33,7 @@ from tests.soak.fleet import (
     robot_tokens,
     send_script,
     transitions_by_mission,
+    wait_acked,
 )
 from tests.soak.pg import PrivatePostgres
 
@@ -157,11 +158,7 @@ def database_restarts(pg: PrivatePostgres, restarts: int, seed: int, probe: dict
     def run(target: Any, acks: Acks, total: int) -> list[str]:
         for n in range(1, restarts + 1):
             goal = total * n / (restarts + 1) + rng.uniform(0, total / (4 * (restarts + 1)))
-            while True:
-                with acks.lock:
-                    if sum(len(v) for v in acks.tuples.values()) >= goal:
-                        break
-                time.sleep(0.01)
+            wait_acked(acks, goal, f"before database restart {n}")
             pg.stop("immediate")
             try:
                 for s in target.apis:  # every API process is up and says so, with the database down
