@@ -51,6 +51,10 @@ class StatusDocuments:
         still that entry's, against a checkpoint at most STATUS_CACHE_S older than the newest. A document
         without a proof is not reused this way: the proof is served as soon as a checkpoint covers the entry.
         """
+        if view.status == "expired":
+            # An expired view ignores the stored status, so a later entry (a timer after expiry) can leave the
+            # view unchanged while the entry behind it moves on: look the proof up each time.
+            return None
         cached = self._latest.get(view)
         if (cached is not None and cached[1]["log"] is not None
                 and self.clock.monotonic() - cached[0] < STATUS_CACHE_S):

@@ -70,3 +70,12 @@ def test_a_document_is_encoded_once_and_as_jsonio_writes_it(docs: tuple[StatusDo
     assert d.encoded(doc) is data
     other = d.document(StatusView("cert_2", "valid", None, None, VIEW.since, 7), None)
     assert jsonio.loads(d.encoded(other))["certificate_id"] == "cert_2"
+
+
+def test_an_expired_view_always_looks_its_proof_up(docs: tuple[StatusDocuments, ManualClock]) -> None:
+    # Expiry hides the stored status: a timer entry after expiry leaves the view as it was while the entry
+    # behind it (and so its proof) moves on.
+    d, _ = docs
+    expired = StatusView("cert_1", "expired", None, None, VIEW.since, 7)
+    d.document(expired, LOG)
+    assert d.recent_with_proof(expired) is None
