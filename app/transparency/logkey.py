@@ -9,15 +9,13 @@ configuring another origin for it is refused rather than silently starting a new
 from __future__ import annotations
 
 import hashlib
-import os
-import secrets
 from pathlib import Path
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
 from app.errors import VerirosError
-from app.transparency.note import ALG_ED25519, NoteError, Signer, valid_name
+from app.transparency.note import ALG_ED25519, NoteError, Signer, create_key_file, valid_name
 
 KEY_FILE = "log.key"
 
@@ -72,26 +70,7 @@ def load_or_create(data_dir: Path, origin: str | None = None) -> Signer:
 
 
 def _write_new(path: Path, skey: str) -> None:
-    """Create the key file 0600 and fsync it; if another process created one meanwhile, theirs wins."""
-    tmp = path.with_name(f".{KEY_FILE}.{secrets.token_hex(4)}.tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.fchmod(fd, 0o600)
-            os.write(fd, (skey + "\n").encode("ascii"))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        try:
-            os.link(tmp, path)  # atomic and refuses to replace an existing key
-        except FileExistsError:
-            pass
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        create_key_file(path, skey)
     except OSError as exc:
         raise LogKeyError(f"cannot write the log key {path}: {exc.strerror}") from None
-    finally:
-        tmp.unlink(missing_ok=True)

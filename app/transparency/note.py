@@ -20,10 +20,13 @@ from __future__ import annotations
 import base64
 import binascii
 import hashlib
+import os
 import re
+import secrets
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 from cryptography.exceptions import InvalidSignature as _CryptoInvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
@@ -362,3 +365,28 @@ def add_signature_lines(note_text: str, lines: str) -> str:
         if s not in merged:
             merged.append(s)
     return Note(base.text, tuple(merged)).format()
+
+
+def create_key_file(path: Path, skey: str) -> None:
+    """Write a signer key file once: 0600, fsynced with its directory, atomically; never replaces an existing
+    file (a concurrent creator's key wins and this one is dropped). Raises OSError."""
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.fchmod(fd, 0o600)
+            os.write(fd, (skey + "\n").encode("ascii"))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.link(tmp, path)  # atomic, and refuses to replace an existing key
+        except FileExistsError:
+            pass
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -26,7 +26,6 @@ import hashlib
 import logging
 import os
 import re
-import secrets
 import sqlite3
 import threading
 import time
@@ -55,6 +54,7 @@ from app.transparency.note import (
     Signer,
     UnverifiedNote,
     Verifier,
+    create_key_file,
     open_note,
     parse_note,
 )
@@ -124,29 +124,10 @@ def load_or_create_key(data_dir: Path, name: str | None = None, *,
 
 
 def _write_new_key(path: Path, skey: str) -> None:
-    """Write the key file atomically (0600, fsync'd); a concurrent creator's key wins and ours is dropped."""
-    tmp = path.with_name(f".{KEY_FILE}.{secrets.token_hex(4)}.tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.fchmod(fd, 0o600)
-            os.write(fd, (skey + "\n").encode("ascii"))
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        try:
-            os.link(tmp, path)  # fails if another process created the key meanwhile: keep theirs
-        except FileExistsError:
-            pass
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+        create_key_file(path, skey)
     except OSError as exc:
         raise WitnessError(f"cannot write the witness key {path}: {exc.strerror}") from None
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def parse_log_key(text: str) -> Verifier:
