@@ -34,12 +34,15 @@ class LocalServer:
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = data_dir / "serve.log"
 
+    def command(self, *extra: str) -> list[str]:
+        """The server's command line (a subclass may run something else that answers /healthz)."""
+        return [VERIROS, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir),
+                *extra]
+
     def start(self, *extra: str) -> "LocalServer":
         self.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)  # serve refuses a directory others may write
         log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([VERIROS, "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                      "--data-dir", str(self.data_dir), *extra],
-                                     stdout=log, stderr=subprocess.STDOUT, env=self.env)
+        self.proc = subprocess.Popen(self.command(*extra), stdout=log, stderr=subprocess.STDOUT, env=self.env)
         log.close()
         # Generous: on this 2-core machine under a loaded CI run, importing the server alone took 43 s of wall
         # clock (2 s of CPU); a server that fails exits, and that is reported at once.

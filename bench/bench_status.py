@@ -16,7 +16,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import httpx
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
@@ -71,24 +70,8 @@ def serve(data_dir: str, port: int) -> None:
 class BenchServer(LocalServer):
     """A LocalServer running `serve()` above instead of `veriros serve`."""
 
-    def start(self, *extra: str) -> "BenchServer":
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([sys.executable, __file__, "--serve", str(self.data_dir), str(self.port)],
-                                     stdout=log, stderr=subprocess.STDOUT, env=self.env)
-        log.close()
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"bench server exited: {self.log_path.read_text()[-3000:]}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1, trust_env=False).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise RuntimeError("bench server did not answer /healthz within 60 s")
+    def command(self, *extra: str) -> list[str]:
+        return [sys.executable, __file__, "--serve", str(self.data_dir), str(self.port)]
 
 
 def main() -> None:
