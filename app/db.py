@@ -278,12 +278,19 @@ def alembic_config(url: str) -> Config:
 
 
 def upgrade(url: str) -> None:
-    """Apply every migration up to head (what `veriros serve` does on start)."""
+    """Apply every migration up to head (what `veriros serve` does on start).
+
+    A database already at head (every start but the first) is left alone after one read of its revision:
+    Alembic's own no-op upgrade loads env.py and every migration script each time, which costs more than the
+    rest of a start."""
+    if current_revision(url) == head_revision():
+        return
     command.upgrade(alembic_config(url), "head")
 
 
+@functools.lru_cache(maxsize=1)
 def head_revision() -> str:
-    """The newest migration's revision id."""
+    """The newest migration's revision id (read once: the scripts ship with the code of this process)."""
     head = ScriptDirectory.from_config(alembic_config("sqlite://")).get_current_head()
     assert head is not None, "migrations/ has no revisions"
     return head

@@ -42,8 +42,9 @@ def migrated_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return db
 
 
-pytest_configure, pytest_generate_tests, pytest_collection_modifyitems, pytest_terminal_summary = (
-    pg.pytest_configure, pg.pytest_generate_tests, pg.pytest_collection_modifyitems, pg.pytest_terminal_summary)
+(pytest_configure, pytest_generate_tests, pytest_collection_modifyitems, pytest_sessionstart, pytest_sessionfinish,
+ pytest_terminal_summary) = (pg.pytest_configure, pg.pytest_generate_tests, pg.pytest_collection_modifyitems,
+                             pg.pytest_sessionstart, pg.pytest_sessionfinish, pg.pytest_terminal_summary)
 
 
 @pytest.fixture

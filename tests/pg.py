@@ -31,7 +31,10 @@ MARK = "both_databases"
 BACKENDS = ("sqlite", "postgresql")
 
 _names = itertools.count(1)
-_state: dict[str, Any] = {"reachable": None, "error": "", "template": None, "databases": None, "skipped": 0}
+# "deselected": tests taken out at collection (every xdist worker collects them all); "skipped": tests that
+# found the server gone when they ran.
+_state: dict[str, Any] = {"reachable": None, "error": "", "template": None, "databases": None, "skipped": 0,
+                          "deselected": 0}
 _lock = threading.RLock()
 
 
@@ -196,13 +199,36 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if wanted and not reachable():
         config.hook.pytest_deselected(items=wanted)
         items[:] = [i for i in items if not needs_postgresql(i)]
-        _state["skipped"] += len(wanted)
+        _state["deselected"] += len(wanted)
+
+
+class _WorkerCounts:
+    """Under pytest-xdist the workers collect and run the tests: the controller adds up what they skipped."""
+
+    def pytest_testnodedown(self, node: Any, error: Any) -> None:
+        out = getattr(node, "workeroutput", {})
+        _state["skipped"] += int(out.get("pg_skipped", 0))
+        _state["deselected"] = max(_state["deselected"], int(out.get("pg_deselected", 0)))
+        _state["error"] = _state["error"] or str(out.get("pg_error", ""))
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    if session.config.pluginmanager.hasplugin("xdist") and not hasattr(session.config, "workeroutput"):
+        session.config.pluginmanager.register(_WorkerCounts(), "veriros-pg-worker-counts")
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    finish()  # in every process that made databases (each xdist worker has its own template)
+    out = getattr(session.config, "workeroutput", None)
+    if out is not None:
+        out["pg_skipped"], out["pg_deselected"], out["pg_error"] = (_state["skipped"], _state["deselected"],
+                                                                    _state["error"])
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
-    finish()
-    if _state["skipped"]:
+    missed = _state["skipped"] + _state["deselected"]
+    if missed:
         u = make_url(SERVER_URL)
         terminalreporter.write_line(
-            f"PostgreSQL at {u.host}:{u.port or 5432} is unreachable ({_state['error']}): {_state['skipped']} "
+            f"PostgreSQL at {u.host}:{u.port or 5432} is unreachable ({_state['error']}): {missed} "
             "tests that need it were not run", yellow=True)

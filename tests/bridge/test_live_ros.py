@@ -92,9 +92,17 @@ def wait_for(cond: Callable[[], bool], timeout: float, what: str,
         time.sleep(0.05)
 
 
+# Fast DDS maps a domain id to UDP ports 7400 + 250 * id (+ offsets), so ids stay below 233. Tests of one pytest
+# process run one after another; parallel processes (pytest-xdist workers gw0, gw1, ..., or another checkout's
+# suite) must not meet: each xdist worker draws from its own band of ids, at random within it.
+_DOMAIN_BAND = 40
+
+
 @pytest.fixture
 def domain() -> int:
-    return random.Random().randrange(1, 100)
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    band = int(worker[2:]) % 5 if worker.startswith("gw") else 0
+    return 1 + band * _DOMAIN_BAND + random.Random().randrange(_DOMAIN_BAND)
 
 
 @pytest.fixture
