@@ -88,6 +88,17 @@ def test_head_revision_is_a_known_revision(url: str) -> None:
     assert current_revision(url) == head_revision()
 
 
+def test_upgrade_runs_alembic_only_for_a_database_behind_head(url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+    real = command.upgrade
+    monkeypatch.setattr(command, "upgrade", lambda cfg, rev: (calls.append(rev), real(cfg, rev)))
+    upgrade(url)  # at head: one read of alembic_version, no migration scripts loaded
+    assert calls == []
+    command.downgrade(alembic_config(url), "-1")
+    upgrade(url)
+    assert calls == ["head"] and current_revision(url) == head_revision()
+
+
 def test_downgrade_to_base_removes_everything_and_upgrade_restores_it(url: str) -> None:
     from sqlalchemy import inspect
 
