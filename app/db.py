@@ -15,7 +15,7 @@ import functools
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -233,6 +233,23 @@ def run(conn: Connection, statement: str, params: Any = None) -> Any:
     if not params:  # no parameters: the driver does no placeholder (or %) processing
         return conn.exec_driver_sql(statement)
     return conn.exec_driver_sql(sql(conn.dialect, statement), params)
+
+
+def insert_rows(conn: Connection, table_columns: str, pg_types: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    """INSERT `rows` into `table_columns` ("table (col, ...)"), in the order given.
+
+    PostgreSQL gets ONE statement, each column as one array sent in binary (`unnest`): one executor run
+    instead of one per row, and no text escaping of the bodies on either side (half the time of a pipelined
+    executemany at 100 ledger rows). Row triggers still fire per row, in array order. `pg_types` are the
+    columns' PostgreSQL types. SQLite keeps its executemany (a loop inside one call, no round trips)."""
+    if not rows:
+        return
+    if conn.dialect.name == "postgresql":
+        arrays = tuple(list(col) for col in zip(*rows))
+        args = ", ".join(f"%b::{t}[]" for t in pg_types)
+        conn.exec_driver_sql(f"INSERT INTO {table_columns} SELECT * FROM unnest({args})", arrays)
+        return
+    run(conn, f"INSERT INTO {table_columns} VALUES ({', '.join('?' * len(pg_types))})", list(rows))
 
 
 def run_named(conn: Connection, statement: str, params: Mapping[str, Any]) -> Any:

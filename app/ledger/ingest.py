@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import threading
 import uuid
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy.engine import Connection, Engine
@@ -48,41 +48,63 @@ class AppendListeners:
             fn()
 
 
-def store_batch(conn: Connection, meta: CertMeta, prepared: list[PreparedTuple], recorded_at: str,
-                actor: Mapping[str, Any] | None = None) -> IngestResult:
-    """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index.
-
-    Stored bodies carry the poster as `actor`; a retry is compared without it, so the same tuple resent with
-    another token of the same robot is still a duplicate, not a conflict."""
-    existing = {seq: without_actor(text) for seq, text in
-                repo.existing_evidence(conn, meta.id, [p.robot_seq for p in prepared]).items()}
-    seen: dict[int, str] = {}
-    new: list[PreparedTuple] = []
-    duplicates = 0
-    for i, p in enumerate(prepared):
-        before = seen.get(p.robot_seq, existing.get(p.robot_seq))
-        if before is not None:
-            if before != p.body_text:
-                raise Conflict(f"tuples[{i}].seq {p.robot_seq} is already taken by a tuple with different "
-                               "content; nothing stored", field=f"tuples[{i}].seq")
-            duplicates += 1
-            continue
-        seen[p.robot_seq] = p.body_text
-        new.append(p)
-    entries = repo.append(conn, [(KIND_EVIDENCE, meta.id, with_actor(p.body_text, actor)) for p in new], recorded_at)
-    repo.insert_evidence_index(conn, [(meta.id, p.robot_seq, e.seq) for p, e in zip(new, entries)])
-    h = LedgerHead(entries[-1].seq, entries[-1].hash) if entries else repo.head(conn)
-    return IngestResult(len(new), duplicates, h)
-
-
 @dataclass(eq=False)
 class _Job:
     meta: CertMeta
     prepared: list[PreparedTuple]
     actor: Mapping[str, Any] | None = None
+    stored: list[str] = field(init=False)  # the ledger bodies (tuple + actor): built before the lock is taken
     result: IngestResult | None = None
     error: BaseException | None = None
     done: bool = False
+
+    def __post_init__(self) -> None:
+        self.stored = [with_actor(p.body_text, self.actor) for p in self.prepared]
+
+
+def store_batches(conn: Connection, jobs: Sequence[_Job], recorded_at: str) -> None:
+    """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index.
+
+    Each batch is judged on its own against what is stored and what earlier batches of the group accepted, so
+    a conflict refuses only its batch (`job.error`); the accepted tuples of all batches are then appended as
+    one run of entries: one existing-evidence query, one head read, one insert per table and one tree update
+    for the whole group, which is what the group holds the write lock for. Stored bodies carry the poster as
+    `actor`; a retry is compared without it, so the same tuple resent with another token of the same robot is
+    a duplicate, not a conflict."""
+    existing = repo.existing_evidence_many(conn, [(j.meta.id, [p.robot_seq for p in j.prepared]) for j in jobs])
+    taken = {key: without_actor(text) for key, text in existing.items()}
+    accepted: list[tuple[_Job, list[int], int]] = []  # job, indexes of its new tuples, its duplicates
+    for job in jobs:
+        cid = job.meta.id
+        seen: dict[int, str] = {}
+        new: list[int] = []
+        duplicates = 0
+        try:
+            for i, p in enumerate(job.prepared):
+                before = seen.get(p.robot_seq, taken.get((cid, p.robot_seq)))
+                if before is not None:
+                    if before != p.body_text:
+                        raise Conflict(f"tuples[{i}].seq {p.robot_seq} is already taken by a tuple with different "
+                                       "content; nothing stored", field=f"tuples[{i}].seq")
+                    duplicates += 1
+                    continue
+                seen[p.robot_seq] = p.body_text
+                new.append(i)
+        except Conflict as exc:
+            job.error = exc
+            continue
+        taken.update(((cid, rseq), text) for rseq, text in seen.items())
+        accepted.append((job, new, duplicates))
+    rows = [(job, i) for job, new, _ in accepted for i in new]
+    entries = repo.append(conn, [(KIND_EVIDENCE, job.meta.id, job.stored[i]) for job, i in rows], recorded_at)
+    repo.insert_evidence_index(conn, [(job.meta.id, job.prepared[i].robot_seq, e.seq)
+                                      for (job, i), e in zip(rows, entries)])
+    final = LedgerHead(entries[-1].seq, entries[-1].hash) if entries else repo.head(conn)
+    at = 0
+    for job, new, duplicates in accepted:
+        at += len(new)
+        own = LedgerHead(entries[at - 1].seq, entries[at - 1].hash) if new else final
+        job.result = IngestResult(len(new), duplicates, own)
 
 
 class GroupCommitter:
@@ -136,12 +158,7 @@ class GroupCommitter:
         try:
             with self.engine.connect() as conn:
                 with conn.begin():  # BEGIN IMMEDIATE: the head is read under the lock
-                    recorded_at = format_recorded_at(self.clock.now())
-                    for job in group:
-                        try:
-                            job.result = store_batch(conn, job.meta, job.prepared, recorded_at, job.actor)
-                        except Conflict as exc:
-                            job.error = exc
+                    store_batches(conn, group, format_recorded_at(self.clock.now()))
         except BaseException as exc:  # noqa: BLE001 - every batch of the group learns the commit failed
             for job in group:
                 job.result = None

@@ -14,7 +14,7 @@ from typing import Any
 
 from sqlalchemy.engine import Connection
 
-from app.db import run
+from app.db import insert_rows, run
 from app.ledger.hashing import ChainVerifier, LedgerEntry, VerifyResult, seal
 from app.ledger.models import LedgerHead, Revocation, StoredStatus
 from app.transparency import store as tlog_store
@@ -55,8 +55,8 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         rows.append((e.seq, kind, cid, body_text, recorded_at, prev_hash, e.hash))
         entries.append(e)
         prev_seq, prev_hash = e.seq, e.hash
-    run(conn, "INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
-                         "VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+    insert_rows(conn, "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)",
+                ("bigint", "text", "text", "text", "text", "text", "text"), rows)
     tlog_store.append_entries(conn, entries, head_hash)  # the Merkle tree follows in the same transaction
     return entries
 
@@ -102,6 +102,26 @@ def triggers(conn: Connection) -> list[str]:
 # ---------------------------------------------------------------------------------------------------- evidence
 
 
+def existing_evidence_many(conn: Connection,
+                           wanted: Sequence[tuple[str, Sequence[int]]]) -> dict[tuple[str, int], str]:
+    """(certificate id, robot seq) -> stored body text, for the asked seqs that are already stored.
+
+    On PostgreSQL one statement for all of them (a group commit asks for several batches while it holds the
+    write lock): the pairs as two arrays joined to the primary key, each an index probe however much
+    evidence the certificate has. SQLite answers each certificate's seqs with `existing_evidence`."""
+    if conn.dialect.name != "postgresql":
+        return {(cid, rseq): body for cid, seqs in wanted for rseq, body in existing_evidence(conn, cid, seqs).items()}
+    cids = [cid for cid, seqs in wanted for _ in seqs]
+    rseqs = [int(s) for _, seqs in wanted for s in seqs]
+    if not rseqs:
+        return {}
+    rows = conn.exec_driver_sql(
+        "SELECT e.certificate_id, e.robot_seq, l.body FROM unnest(%b::text[], %b::bigint[]) AS w(cid, rseq) "
+        "JOIN evidence_index e ON e.certificate_id = w.cid AND e.robot_seq = w.rseq "
+        "JOIN ledger_entries l ON l.seq = e.ledger_seq", (cids, rseqs)).fetchall()
+    return {(r[0], int(r[1])): r[2] for r in rows}
+
+
 def existing_evidence(conn: Connection, certificate_id: str, robot_seqs: Sequence[int]) -> dict[int, str]:
     """robot seq -> stored body text, for the given seqs that the certificate already has."""
     out: dict[int, str] = {}
@@ -119,9 +139,7 @@ def existing_evidence(conn: Connection, certificate_id: str, robot_seqs: Sequenc
 
 def insert_evidence_index(conn: Connection, rows: Sequence[tuple[str, int, int]]) -> None:
     """(certificate_id, robot_seq, ledger_seq) rows; the primary key refuses a second copy of a seq."""
-    if rows:
-        run(conn, "INSERT INTO evidence_index (certificate_id, robot_seq, ledger_seq) VALUES (?, ?, ?)",
-                             list(rows))
+    insert_rows(conn, "evidence_index (certificate_id, robot_seq, ledger_seq)", ("text", "bigint", "bigint"), rows)
 
 
 def evidence_page(conn: Connection, certificate_id: str, after_ledger_seq: int,
