@@ -137,7 +137,12 @@ def test_serve_runs_as_the_documented_role_which_cannot_update_or_delete_the_led
             owner.execute("UPDATE ledger_entries SET body = '{}' WHERE seq = 2")
         with pytest.raises(psycopg.errors.RaiseException, match="append-only: DELETE refused"):
             owner.execute("DELETE FROM evidence_index")
+        # Past the head: the chain trigger; a seq already stored: the primary key (the trigger runs after the
+        # statement's rows, migration 0007).
         with pytest.raises(psycopg.errors.RaiseException, match="must extend the chain head"):
+            owner.execute("INSERT INTO ledger_entries (seq, kind, body, recorded_at, prev_hash, hash) "
+                          "SELECT MAX(seq) + 2, 'evidence', '{}', 'x', 'x', 'x' FROM ledger_entries")
+        with pytest.raises(psycopg.errors.UniqueViolation):
             owner.execute("INSERT INTO ledger_entries (seq, kind, body, recorded_at, prev_hash, hash) "
                           "VALUES (1, 'evidence', '{}', 'x', 'x', 'x')")
 

@@ -80,6 +80,46 @@ def test_inserts_that_do_not_extend_the_head_are_refused(db: tuple[str, Engine],
     raw.close()
 
 
+@pytest.mark.both_databases
+def test_the_insert_trigger_refuses_every_statement_that_does_not_extend_the_head(db: tuple[str, Engine]) -> None:
+    """Through the project's own multi-row insert (one unnest statement on PostgreSQL, checked by a statement
+    trigger; executemany on SQLite, checked row by row): a gap, a wrong prev_hash, a bad row in the middle of
+    an otherwise good run, a second copy of a seq, a wrong genesis link are refused, and nothing of the
+    refused statement is stored; a correct run is accepted."""
+    from sqlalchemy import exc as sa_exc
+
+    from app.db import insert_rows
+    from app.ledger.hashing import seal
+
+    cols = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
+    types = ("bigint", "text", "text", "text", "text", "text", "text")
+
+    def row(seq: int, prev: str) -> tuple[int, str, None, str, str, str, str]:
+        return (seq, "evidence", None, "{}", T, prev, seal(prev, seq, "evidence", None, "{}", T).hash)
+
+    def refused(rows: list[tuple[int, str, None, str, str, str, str]]) -> None:
+        with pytest.raises(sa_exc.DBAPIError, match="extend the chain|duplicate key|UNIQUE constraint"):
+            with db[1].connect() as conn, conn.begin():
+                insert_rows(conn, cols, types, rows)
+
+    refused([row(1, "f" * 64)])                                  # the first entry must link to genesis
+    _append(db[1], 2)
+    with db[1].connect() as conn:
+        h = repository.head(conn)
+    good3 = row(3, h.hash)
+    refused([row(4, h.hash)])                                    # a gap
+    refused([row(3, "0" * 64)])                                  # not the head's hash
+    refused([good3, row(4, "e" * 64), row(5, "e" * 64)])         # one bad link inside a run
+    refused([good3, row(5, good3[6])])                           # a gap inside a run
+    refused([row(2, "0" * 64)])                                  # a seq stored twice
+    with db[1].connect() as conn:
+        assert repository.head(conn) == h
+    with db[1].connect() as conn, conn.begin():
+        insert_rows(conn, cols, types, [good3, row(4, good3[6])])
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
+
+
 def test_a_row_edited_behind_the_databases_back_is_found(db: tuple[str, Engine], tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     _append(db[1], 5)
