@@ -76,6 +76,8 @@ def append_entries(conn: Connection, entries: Sequence[LedgerEntry], prev_hash: 
               for e in entries]
     edge = _EDGES.get(conn, first_index, prev_hash)
     if edge is None:
+        edge = _read_edge(conn, first_index)
+    if edge is None:
         size = tree_size(conn)
         if size < first_index:
             size = catch_up(conn, first_index)
@@ -135,6 +137,39 @@ def _load_edge(conn: Connection, size: int) -> Edge:
             if len(data) < width * HASH_SIZE:
                 raise TreeError(f"tile {level}/{idx} holds {len(data) // HASH_SIZE} hashes, expected {width}")
             data = data[:width * HASH_SIZE]
+        edge.append((idx, data))
+    return edge
+
+
+def _read_edge(conn: Connection, size: int) -> Edge | None:
+    """The right edge of the stored tree in ONE query, if the tree has exactly `size` leaves (else None).
+
+    What an append needs after another process appended (its cached edge is then stale): the rightmost tile
+    of each level, plus every level-0 tile from the one holding leaf `size` - 1 on, which shows the tree's
+    real size (the same rule as `tree_size`: the rightmost level-0 tile). One round trip inside the write
+    lock instead of a size query and one per level."""
+    wanted: list[tuple[int, int, int]] = []  # level, index of its rightmost tile, hashes in it
+    for level in range(0, 64):
+        hashes_at_level = size >> (TILE_HEIGHT * level)
+        if level and hashes_at_level == 0:
+            break
+        idx, width = divmod(hashes_at_level, TILE_WIDTH)
+        wanted.append((level, idx, width))
+    first0 = (size - 1) // TILE_WIDTH if size else 0
+    upper = [(lv, i) for lv, i, width in wanted[1:] if width]
+    where = " OR ".join(["(level = 0 AND idx >= ?)"] + ["(level = ? AND idx = ?)"] * len(upper))
+    rows = run(conn, f"SELECT level, idx, hashes FROM tlog_tiles WHERE {where}",
+               (first0, *(x for pair in upper for x in pair))).fetchall()
+    tiles = {(int(r[0]), int(r[1])): bytes(r[2]) for r in rows}
+    level0 = [i for lv, i in tiles if lv == 0]
+    stored = max(level0) * TILE_WIDTH + len(tiles[(0, max(level0))]) // HASH_SIZE if level0 else 0
+    if stored != size:
+        return None
+    edge: Edge = []
+    for level, idx, width in wanted:
+        data = tiles.get((level, idx), b"")[:width * HASH_SIZE] if width else b""
+        if len(data) < width * HASH_SIZE:
+            raise TreeError(f"tile {level}/{idx} holds {len(data) // HASH_SIZE} hashes, expected {width}")
         edge.append((idx, data))
     return edge
 

@@ -176,3 +176,38 @@ def test_a_rolled_back_append_does_not_poison_the_next_one(engine: Engine) -> No
     mem = _memory(engine)
     with engine.connect() as conn:
         assert store.root_hash(conn, 11) == merkle.root(mem, 11)
+
+
+def test_the_edge_read_in_one_query_is_the_edge_read_tile_by_tile(engine: Engine) -> None:
+    total = 0
+    for n in (1, 254, 1, 1, 255, 256, 513, 3):
+        _append(engine, n, start=total)
+        total += n
+        with engine.connect() as conn:
+            assert store.tree_size(conn) == total
+            assert store._read_edge(conn, total) == store._load_edge(conn, total)
+            # a size the tree does not have (behind or ahead of the ledger) is not answered from the edge
+            assert store._read_edge(conn, total - 1) is None
+            assert store._read_edge(conn, total + 1) is None
+
+
+def test_appends_alternating_with_another_process_keep_the_roots_of_a_fresh_tree(engine: Engine) -> None:
+    # The cached edge of this "process" is stale after every append of the other one, which must be noticed
+    # and the edge re-read (one query), crossing tile boundaries at levels 0 and 1.
+    store.watch_engine(engine)
+    other = make_engine(engine.url.render_as_string(hide_password=False))
+    total = 0
+    try:
+        for i, n in enumerate((5, 251, 1, 300, 255, 256, 2, 1, 1)):
+            _append(engine if i % 2 == 0 else other, n, start=total)
+            total += n
+            _append(engine, 1, start=10_000 + i)  # the watched engine now has a valid cached edge again
+            total += 1
+    finally:
+        other.dispose()
+    mem = _memory(engine)
+    with engine.connect() as conn:
+        assert store.tree_size(conn) == total
+        for size in range(1, total + 1, 7):
+            assert store.root_hash(conn, size) == merkle.root(mem, size)
+        assert store.root_hash(conn, total) == merkle.root(mem, total)
