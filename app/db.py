@@ -11,11 +11,12 @@ costs microseconds instead of SQLAlchemy's compilation on every call (the ingest
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -233,6 +234,30 @@ def run(conn: Connection, statement: str, params: Any = None) -> Any:
     if not params:  # no parameters: the driver does no placeholder (or %) processing
         return conn.exec_driver_sql(statement)
     return conn.exec_driver_sql(sql(conn.dialect, statement), params)
+
+
+@contextlib.contextmanager
+def pipelined(conn: Connection) -> Iterator[None]:
+    """On PostgreSQL, the statements issued inside go to the server as one batch (psycopg's pipeline mode) and
+    are checked when the block ends: one round trip for several writes. Only statements that return no rows
+    (SQLAlchemy reads a result before the batch is sent, and would see none). Elsewhere it does nothing.
+
+    A statement that fails inside the batch is raised at the end as the SQLAlchemy error its driver error maps
+    to (OperationalError for a lost connection, ...), as for a statement run alone, so callers classify it the
+    same way (`storage_unavailable`)."""
+    if conn.dialect.name != "postgresql":
+        yield
+        return
+    import psycopg
+    from sqlalchemy import exc as sa_exc
+
+    raw: Any = conn.connection.driver_connection
+    try:
+        with raw.pipeline():
+            yield
+    except psycopg.Error as exc:
+        raise sa_exc.DBAPIError.instance("(pipelined writes)", None, exc, psycopg.Error,
+                                         connection_invalidated=bool(raw.closed)) from exc
 
 
 def insert_rows(conn: Connection, table_columns: str, pg_types: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:

@@ -16,7 +16,7 @@ from app.errors import Conflict, InternalError
 from app.ledger import repository as repo
 from app.ledger.evidence import PreparedTuple, with_actor, without_actor
 from app.ledger.facts import CertMeta
-from app.ledger.hashing import format_recorded_at
+from app.ledger.hashing import LedgerEntry, format_recorded_at
 from app.ledger.models import IngestResult, LedgerHead
 
 KIND_EVIDENCE = "evidence"
@@ -96,9 +96,13 @@ def store_batches(conn: Connection, jobs: Sequence[_Job], recorded_at: str) -> N
         taken.update(((cid, rseq), text) for rseq, text in seen.items())
         accepted.append((job, new, duplicates))
     rows = [(job, i) for job, new, _ in accepted for i in new]
-    entries = repo.append(conn, [(KIND_EVIDENCE, job.meta.id, job.stored[i]) for job, i in rows], recorded_at)
-    repo.insert_evidence_index(conn, [(job.meta.id, job.prepared[i].robot_seq, e.seq)
-                                      for (job, i), e in zip(rows, entries)])
+
+    def index(entries: list[LedgerEntry]) -> None:
+        repo.insert_evidence_index(conn, [(job.meta.id, job.prepared[i].robot_seq, e.seq)
+                                          for (job, i), e in zip(rows, entries)])
+
+    entries = repo.append(conn, [(KIND_EVIDENCE, job.meta.id, job.stored[i]) for job, i in rows], recorded_at,
+                          then=index)
     final = LedgerHead(entries[-1].seq, entries[-1].hash) if entries else repo.head(conn)
     at = 0
     for job, new, duplicates in accepted:

@@ -9,12 +9,12 @@ trigger of migration 0002 would refuse it anyway).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from sqlalchemy.engine import Connection
 
-from app.db import insert_rows, run
+from app.db import insert_rows, pipelined, run
 from app.ledger.hashing import ChainVerifier, LedgerEntry, VerifyResult, seal
 from app.ledger.models import LedgerHead, Revocation, StoredStatus
 from app.transparency import store as tlog_store
@@ -37,8 +37,13 @@ def head(conn: Connection) -> LedgerHead:
     return LedgerHead(rows[0][0], rows[0][1]) if rows else LedgerHead(0, GENESIS_HEX)
 
 
-def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recorded_at: str) -> list[LedgerEntry]:
-    """Chain and insert entries `(kind, certificate_id, body_text)` after the head; the caller holds the lock."""
+def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recorded_at: str,
+           then: Callable[[list[LedgerEntry]], None] | None = None) -> list[LedgerEntry]:
+    """Chain and insert entries `(kind, certificate_id, body_text)` after the head; the caller holds the lock.
+
+    Everything is read first (head, the tree's edge), then every write goes out as one batch (on PostgreSQL
+    one round trip inside the write lock, `pipelined`): the entries, the tree's tiles, and whatever `then`
+    writes for the new entries (it must only write)."""
     if not items:
         return []
     last = _rows(conn, "SELECT seq, hash, recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1")
@@ -55,9 +60,13 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         rows.append((e.seq, kind, cid, body_text, recorded_at, prev_hash, e.hash))
         entries.append(e)
         prev_seq, prev_hash = e.seq, e.hash
-    insert_rows(conn, "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)",
-                ("bigint", "text", "text", "text", "text", "text", "text"), rows)
-    tlog_store.append_entries(conn, entries, head_hash)  # the Merkle tree follows in the same transaction
+    edge = tlog_store.right_edge(conn, entries[0].seq - 1, head_hash)
+    with pipelined(conn):
+        insert_rows(conn, "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)",
+                    ("bigint", "text", "text", "text", "text", "text", "text"), rows)
+        tlog_store.append_entries(conn, entries, head_hash, edge)  # the Merkle tree follows in the same transaction
+        if then is not None:
+            then(entries)
     return entries
 
 

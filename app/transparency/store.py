@@ -61,28 +61,40 @@ def leaf_data(seq: int, kind: str, certificate_id: str | None, body_text: str, r
     return entry_bytes(seq, kind, certificate_id, body_text, recorded_at)
 
 
-def append_entries(conn: Connection, entries: Sequence[LedgerEntry], prev_hash: str) -> None:
+def right_edge(conn: Connection, size: int, head: str) -> Edge:
+    """The right edge of the tree of `size` leaves, for an append after the ledger entry with chain hash `head`.
+
+    All the reading an append needs, so its writes can follow without waiting on results (they go to the
+    database in one batch, `app.db.pipelined`): the cached edge when this process made the last append,
+    else one query; a tree behind the ledger (a database from before migration 0003) is caught up first.
+    """
+    edge = _EDGES.get(conn, size, head)
+    if edge is None:
+        edge = _read_edge(conn, size)
+    if edge is None:
+        stored = tree_size(conn)
+        if stored < size:
+            stored = catch_up(conn, size)
+        if stored != size:
+            raise TreeError(f"the Merkle tree has {stored} leaves but the ledger appends entry {size + 1}")
+        edge = _load_edge(conn, size)
+    return edge
+
+
+def append_entries(conn: Connection, entries: Sequence[LedgerEntry], prev_hash: str,
+                   edge: Edge | None = None) -> None:
     """Add just-inserted ledger entries to the tree, in the same transaction (the caller holds the write lock).
 
     `prev_hash` is the chain hash of the entry before the first (the head they extend): the edge cache is used
-    only for the tree of exactly that head.
-
-    A tree behind the ledger (a database from before migration 0003) is caught up first.
+    only for the tree of exactly that head. With `edge` (from `right_edge`) this only writes.
     """
     if not entries:
         return
     first_index = entries[0].seq - 1
+    if edge is None:
+        edge = right_edge(conn, first_index, prev_hash)
     hashes = [merkle.leaf_hash(entry_bytes(e.seq, e.kind, e.certificate_id, e.body_text, e.recorded_at))
               for e in entries]
-    edge = _EDGES.get(conn, first_index, prev_hash)
-    if edge is None:
-        edge = _read_edge(conn, first_index)
-    if edge is None:
-        size = tree_size(conn)
-        if size < first_index:
-            size = catch_up(conn, first_index)
-        if size != first_index:
-            raise TreeError(f"the Merkle tree has {size} leaves but the ledger appends entry {entries[0].seq}")
     append_leaf_hashes(conn, first_index, hashes, edge=edge, head=entries[-1].hash)
     note_certificate_entries(conn, [(e.seq, e.kind, e.certificate_id) for e in entries])
 

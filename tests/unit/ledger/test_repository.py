@@ -8,6 +8,7 @@ import threading
 from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
+from typing import Any
 
 import pytest
 from sqlalchemy.engine import Engine
@@ -183,3 +184,25 @@ def test_empty_ledger_head_and_range(db: tuple[str, Engine]) -> None:
     with db[1].connect() as conn:
         assert [e.seq for e in repository.read_range(conn, 3, 2)] == [3, 4]
         assert [e.seq for e in repository.iter_entries(conn, 2, chunk=2)] == [2, 3, 4, 5, 6, 7]
+
+
+@pytest.mark.both_databases
+def test_a_write_refused_inside_the_batched_append_fails_the_append_with_the_usual_error(
+        db: tuple[str, Engine]) -> None:
+    """The append's writes go out as one batch on PostgreSQL; one refused write (here a second copy of an
+    evidence index row) still surfaces as SQLAlchemy's IntegrityError, as a statement run alone does, and the
+    transaction stores nothing."""
+    from sqlalchemy import exc as sa_exc
+
+    def index_twice(entries: list[Any]) -> None:
+        repository.insert_evidence_index(conn, [("c", 1, entries[0].seq), ("c", 1, entries[1].seq)])
+
+    with pytest.raises(sa_exc.IntegrityError):
+        with db[1].connect() as conn, conn.begin():
+            repository.append(conn, [("evidence", "c", canonical_body({"i": i})) for i in range(2)], T,
+                              then=index_twice)
+    with db[1].connect() as conn:
+        assert repository.head(conn).seq == 0
+    _append(db[1], 3)  # the connection went back to the pool usable
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 3, "first_bad_seq": None}
