@@ -115,9 +115,10 @@ class GroupCommitter:
     """Group commit: concurrent batches share one write transaction and one fsync.
 
     Leader/follower: a request whose batch arrives while a commit is running waits; when that commit ends, the
-    first waiter leads the next transaction with every batch queued meanwhile. Each batch is checked (retries,
-    reused seqs) before any of its rows are written, so a conflict in one batch refuses that batch only; a
-    failed commit fails every batch of the group, and none of them was answered before it.
+    first waiter leads the next transaction with every batch queued by the time it holds the write lock. Each
+    batch is checked (retries, reused seqs) before any of its rows are written, so a conflict in one batch
+    refuses that batch only; a failed commit fails every batch of the group, and none of them was answered
+    before it.
     """
 
     MAX_GROUP = 64
@@ -143,10 +144,10 @@ class GroupCommitter:
             lead = not job.done
             if lead:
                 self._leading = True
-                group, self._pending = self._pending[:self.MAX_GROUP], self._pending[self.MAX_GROUP:]
         if lead:
+            group: list[_Job] = []
             try:
-                self._run(group)
+                group = self._run()
             finally:
                 with self._cond:
                     self._leading = False
@@ -158,20 +159,34 @@ class GroupCommitter:
         assert job.result is not None
         return job.result
 
-    def _run(self, group: list[_Job]) -> None:
+    def _take(self) -> list[_Job]:
+        with self._cond:
+            group, self._pending = self._pending[:self.MAX_GROUP], self._pending[self.MAX_GROUP:]
+        return group
+
+    def _run(self) -> list[_Job]:
+        """Lead one transaction; returns the batches it was for.
+
+        The group is taken once the write lock is held, not before: while another process's transaction
+        holds the lock, the batches that arrive here join this one instead of waiting for the next, so
+        processes that take turns at the lock still commit big groups."""
+        group: list[_Job] = []
         try:
             with self.engine.connect() as conn:
                 with conn.begin():  # BEGIN IMMEDIATE: the head is read under the lock
+                    group = self._take()
                     store_batches(conn, group, format_recorded_at(self.clock.now()))
         except BaseException as exc:  # noqa: BLE001 - every batch of the group learns the commit failed
+            group = group or self._take()
             for job in group:
                 job.result = None
                 job.error = job.error if isinstance(job.error, Conflict) else _shared_error(exc)
-            return
+            return group
         self.commits += 1
         self.batches += len(group)
         if any(j.result is not None and j.result.accepted for j in group):
             self.listeners.notify()
+        return group
 
 
 def _shared_error(exc: BaseException) -> BaseException:
