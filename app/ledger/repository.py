@@ -4,7 +4,7 @@ PostgreSQL alike).
 Appends (`append`) must run inside a write transaction that took the lock before reading the head: on the
 project's write engine every transaction starts by taking it (BEGIN IMMEDIATE on SQLite, the advisory lock on
 PostgreSQL; app/db.py), so two writers never read the same head and the chain cannot fork (the insert
-trigger of migration 0002 would refuse it anyway).
+trigger of migration 0002, on PostgreSQL its statement-level form of 0007, would refuse it anyway).
 """
 
 from __future__ import annotations
