@@ -206,3 +206,29 @@ def test_a_write_refused_inside_the_batched_append_fails_the_append_with_the_usu
     _append(db[1], 3)  # the connection went back to the pool usable
     with db[1].connect() as conn:
         assert repository.verify(conn).to_dict() == {"ok": True, "entries": 3, "first_bad_seq": None}
+
+
+@pytest.mark.both_databases
+def test_a_connection_lost_inside_the_batched_append_is_storage_unavailable_and_the_pool_recovers(
+        db: tuple[str, Engine], db_backend: str) -> None:
+    """The server ends the writer's session while its batched writes are in flight (a restart, a failover):
+    the append fails with what a lost connection means elsewhere (503, `storage_unavailable`), nothing is
+    stored, and the next transaction gets a working connection."""
+    if db_backend != "postgresql":
+        pytest.skip("a pipelined batch exists only on PostgreSQL")
+    import psycopg
+
+    from app.db import storage_unavailable
+
+    def killed(entries: list[Any]) -> None:
+        with psycopg.connect(db[0].replace("postgresql+psycopg://", "postgresql://", 1), autocommit=True) as admin:
+            admin.execute("SELECT pg_terminate_backend(%s)", (pid,))
+
+    with pytest.raises(Exception) as failure:
+        with db[1].connect() as conn, conn.begin():
+            pid = conn.exec_driver_sql("SELECT pg_backend_pid()").scalar_one()
+            repository.append(conn, [("evidence", "c", canonical_body({"i": 1}))], T, then=killed)
+    assert storage_unavailable(failure.value) is not None, repr(failure.value)
+    _append(db[1], 2)
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 2, "first_bad_seq": None}
