@@ -4,17 +4,17 @@ PostgreSQL alike).
 Appends (`append`) must run inside a write transaction that took the lock before reading the head: on the
 project's write engine every transaction starts by taking it (BEGIN IMMEDIATE on SQLite, the advisory lock on
 PostgreSQL; app/db.py), so two writers never read the same head and the chain cannot fork (the insert
-trigger of migration 0002 would refuse it anyway).
+trigger of migration 0002, on PostgreSQL its statement-level form of 0007, would refuse it anyway).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from sqlalchemy.engine import Connection
 
-from app.db import run
+from app.db import insert_rows, pipelined, run
 from app.ledger.hashing import ChainVerifier, LedgerEntry, VerifyResult, seal
 from app.ledger.models import LedgerHead, Revocation, StoredStatus
 from app.transparency import store as tlog_store
@@ -37,8 +37,13 @@ def head(conn: Connection) -> LedgerHead:
     return LedgerHead(rows[0][0], rows[0][1]) if rows else LedgerHead(0, GENESIS_HEX)
 
 
-def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recorded_at: str) -> list[LedgerEntry]:
-    """Chain and insert entries `(kind, certificate_id, body_text)` after the head; the caller holds the lock."""
+def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recorded_at: str,
+           then: Callable[[list[LedgerEntry]], None] | None = None) -> list[LedgerEntry]:
+    """Chain and insert entries `(kind, certificate_id, body_text)` after the head; the caller holds the lock.
+
+    Everything is read first (head, the tree's edge), then every write goes out as one batch (on PostgreSQL
+    one round trip inside the write lock, `pipelined`): the entries, the tree's tiles, and whatever `then`
+    writes for the new entries (it must only write)."""
     if not items:
         return []
     last = _rows(conn, "SELECT seq, hash, recorded_at FROM ledger_entries ORDER BY seq DESC LIMIT 1")
@@ -55,9 +60,13 @@ def append(conn: Connection, items: Sequence[tuple[str, str | None, str]], recor
         rows.append((e.seq, kind, cid, body_text, recorded_at, prev_hash, e.hash))
         entries.append(e)
         prev_seq, prev_hash = e.seq, e.hash
-    run(conn, "INSERT INTO ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash) "
-                         "VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
-    tlog_store.append_entries(conn, entries, head_hash)  # the Merkle tree follows in the same transaction
+    edge = tlog_store.right_edge(conn, entries[0].seq - 1, head_hash)
+    with pipelined(conn):
+        insert_rows(conn, "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)",
+                    ("bigint", "text", "text", "text", "text", "text", "text"), rows)
+        tlog_store.append_entries(conn, entries, head_hash, edge)  # the Merkle tree follows in the same transaction
+        if then is not None:
+            then(entries)
     return entries
 
 
@@ -102,6 +111,26 @@ def triggers(conn: Connection) -> list[str]:
 # ---------------------------------------------------------------------------------------------------- evidence
 
 
+def existing_evidence_many(conn: Connection,
+                           wanted: Sequence[tuple[str, Sequence[int]]]) -> dict[tuple[str, int], str]:
+    """(certificate id, robot seq) -> stored body text, for the asked seqs that are already stored.
+
+    On PostgreSQL one statement for all of them (a group commit asks for several batches while it holds the
+    write lock): the pairs as two arrays joined to the primary key, each an index probe however much
+    evidence the certificate has. SQLite answers each certificate's seqs with `existing_evidence`."""
+    if conn.dialect.name != "postgresql":
+        return {(cid, rseq): body for cid, seqs in wanted for rseq, body in existing_evidence(conn, cid, seqs).items()}
+    cids = [cid for cid, seqs in wanted for _ in seqs]
+    rseqs = [int(s) for _, seqs in wanted for s in seqs]
+    if not rseqs:
+        return {}
+    rows = conn.exec_driver_sql(
+        "SELECT e.certificate_id, e.robot_seq, l.body FROM unnest(%b::text[], %b::bigint[]) AS w(cid, rseq) "
+        "JOIN evidence_index e ON e.certificate_id = w.cid AND e.robot_seq = w.rseq "
+        "JOIN ledger_entries l ON l.seq = e.ledger_seq", (cids, rseqs)).fetchall()
+    return {(r[0], int(r[1])): r[2] for r in rows}
+
+
 def existing_evidence(conn: Connection, certificate_id: str, robot_seqs: Sequence[int]) -> dict[int, str]:
     """robot seq -> stored body text, for the given seqs that the certificate already has."""
     out: dict[int, str] = {}
@@ -119,9 +148,7 @@ def existing_evidence(conn: Connection, certificate_id: str, robot_seqs: Sequenc
 
 def insert_evidence_index(conn: Connection, rows: Sequence[tuple[str, int, int]]) -> None:
     """(certificate_id, robot_seq, ledger_seq) rows; the primary key refuses a second copy of a seq."""
-    if rows:
-        run(conn, "INSERT INTO evidence_index (certificate_id, robot_seq, ledger_seq) VALUES (?, ?, ?)",
-                             list(rows))
+    insert_rows(conn, "evidence_index (certificate_id, robot_seq, ledger_seq)", ("text", "bigint", "bigint"), rows)
 
 
 def evidence_page(conn: Connection, certificate_id: str, after_ledger_seq: int,

@@ -8,6 +8,7 @@ import threading
 from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
+from typing import Any
 
 import pytest
 from sqlalchemy.engine import Engine
@@ -80,6 +81,46 @@ def test_inserts_that_do_not_extend_the_head_are_refused(db: tuple[str, Engine],
     raw.close()
 
 
+@pytest.mark.both_databases
+def test_the_insert_trigger_refuses_every_statement_that_does_not_extend_the_head(db: tuple[str, Engine]) -> None:
+    """Through the project's own multi-row insert (one unnest statement on PostgreSQL, checked by a statement
+    trigger; executemany on SQLite, checked row by row): a gap, a wrong prev_hash, a bad row in the middle of
+    an otherwise good run, a second copy of a seq, a wrong genesis link are refused, and nothing of the
+    refused statement is stored; a correct run is accepted."""
+    from sqlalchemy import exc as sa_exc
+
+    from app.db import insert_rows
+    from app.ledger.hashing import seal
+
+    cols = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
+    types = ("bigint", "text", "text", "text", "text", "text", "text")
+
+    def row(seq: int, prev: str) -> tuple[int, str, None, str, str, str, str]:
+        return (seq, "evidence", None, "{}", T, prev, seal(prev, seq, "evidence", None, "{}", T).hash)
+
+    def refused(rows: list[tuple[int, str, None, str, str, str, str]]) -> None:
+        with pytest.raises(sa_exc.DBAPIError, match="extend the chain|duplicate key|UNIQUE constraint"):
+            with db[1].connect() as conn, conn.begin():
+                insert_rows(conn, cols, types, rows)
+
+    refused([row(1, "f" * 64)])                                  # the first entry must link to genesis
+    _append(db[1], 2)
+    with db[1].connect() as conn:
+        h = repository.head(conn)
+    good3 = row(3, h.hash)
+    refused([row(4, h.hash)])                                    # a gap
+    refused([row(3, "0" * 64)])                                  # not the head's hash
+    refused([good3, row(4, "e" * 64), row(5, "e" * 64)])         # one bad link inside a run
+    refused([good3, row(5, good3[6])])                           # a gap inside a run
+    refused([row(2, "0" * 64)])                                  # a seq stored twice
+    with db[1].connect() as conn:
+        assert repository.head(conn) == h
+    with db[1].connect() as conn, conn.begin():
+        insert_rows(conn, cols, types, [good3, row(4, good3[6])])
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
+
+
 def test_a_row_edited_behind_the_databases_back_is_found(db: tuple[str, Engine], tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     _append(db[1], 5)
@@ -143,3 +184,51 @@ def test_empty_ledger_head_and_range(db: tuple[str, Engine]) -> None:
     with db[1].connect() as conn:
         assert [e.seq for e in repository.read_range(conn, 3, 2)] == [3, 4]
         assert [e.seq for e in repository.iter_entries(conn, 2, chunk=2)] == [2, 3, 4, 5, 6, 7]
+
+
+@pytest.mark.both_databases
+def test_a_write_refused_inside_the_batched_append_fails_the_append_with_the_usual_error(
+        db: tuple[str, Engine]) -> None:
+    """The append's writes go out as one batch on PostgreSQL; one refused write (here a second copy of an
+    evidence index row) still surfaces as SQLAlchemy's IntegrityError, as a statement run alone does, and the
+    transaction stores nothing."""
+    from sqlalchemy import exc as sa_exc
+
+    def index_twice(entries: list[Any]) -> None:
+        repository.insert_evidence_index(conn, [("c", 1, entries[0].seq), ("c", 1, entries[1].seq)])
+
+    with pytest.raises(sa_exc.IntegrityError):
+        with db[1].connect() as conn, conn.begin():
+            repository.append(conn, [("evidence", "c", canonical_body({"i": i})) for i in range(2)], T,
+                              then=index_twice)
+    with db[1].connect() as conn:
+        assert repository.head(conn).seq == 0
+    _append(db[1], 3)  # the connection went back to the pool usable
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 3, "first_bad_seq": None}
+
+
+@pytest.mark.both_databases
+def test_a_connection_lost_inside_the_batched_append_is_storage_unavailable_and_the_pool_recovers(
+        db: tuple[str, Engine], db_backend: str) -> None:
+    """The server ends the writer's session while its batched writes are in flight (a restart, a failover):
+    the append fails with what a lost connection means elsewhere (503, `storage_unavailable`), nothing is
+    stored, and the next transaction gets a working connection."""
+    if db_backend != "postgresql":
+        pytest.skip("a pipelined batch exists only on PostgreSQL")
+    import psycopg
+
+    from app.db import storage_unavailable
+
+    def killed(entries: list[Any]) -> None:
+        with psycopg.connect(db[0].replace("postgresql+psycopg://", "postgresql://", 1), autocommit=True) as admin:
+            admin.execute("SELECT pg_terminate_backend(%s)", (pid,))
+
+    with pytest.raises(Exception) as failure:
+        with db[1].connect() as conn, conn.begin():
+            pid = conn.exec_driver_sql("SELECT pg_backend_pid()").scalar_one()
+            repository.append(conn, [("evidence", "c", canonical_body({"i": 1}))], T, then=killed)
+    assert storage_unavailable(failure.value) is not None, repr(failure.value)
+    _append(db[1], 2)
+    with db[1].connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 2, "first_bad_seq": None}
