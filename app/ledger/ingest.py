@@ -159,6 +159,12 @@ class GroupCommitter:
         assert job.result is not None
         return job.result
 
+    @property
+    def queued(self) -> int:
+        """Batches waiting for a transaction (the one being led is not counted once it took them)."""
+        with self._cond:
+            return len(self._pending)
+
     def _take(self) -> list[_Job]:
         with self._cond:
             group, self._pending = self._pending[:self.MAX_GROUP], self._pending[self.MAX_GROUP:]

@@ -70,14 +70,14 @@ def right_edge(conn: Connection, size: int, head: str) -> Edge:
     """
     edge = _EDGES.get(conn, size, head)
     if edge is None:
-        edge = _read_edge(conn, size)
+        edge = read_edge(conn, size)
     if edge is None:
         stored = tree_size(conn)
         if stored < size:
             stored = catch_up(conn, size)
         if stored != size:
             raise TreeError(f"the Merkle tree has {stored} leaves but the ledger appends entry {size + 1}")
-        edge = _load_edge(conn, size)
+        edge = load_edge(conn, size)
     return edge
 
 
@@ -135,7 +135,9 @@ def catch_up(conn: Connection, upto: int | None = None) -> int:
 Edge = list[tuple[int, bytes]]  # per level from 0: (index of the rightmost tile, its hashes so far)
 
 
-def _load_edge(conn: Connection, size: int) -> Edge:
+def load_edge(conn: Connection, size: int) -> Edge:
+    """The right edge of a tree of `size` leaves, tile by tile (one query per level; `read_edge` is the one-query
+    form an append uses)."""
     edge: Edge = []
     for level in range(0, 64):
         hashes_at_level = size >> (TILE_HEIGHT * level)
@@ -153,7 +155,7 @@ def _load_edge(conn: Connection, size: int) -> Edge:
     return edge
 
 
-def _read_edge(conn: Connection, size: int) -> Edge | None:
+def read_edge(conn: Connection, size: int) -> Edge | None:
     """The right edge of the stored tree in ONE query, if the tree has exactly `size` leaves (else None).
 
     What an append needs after another process appended (its cached edge is then stale): the rightmost tile
@@ -195,7 +197,7 @@ def append_leaf_hashes(conn: Connection, size: int, hashes: Sequence[bytes], *, 
     """
     if not hashes:
         return size
-    tiles = list(edge) if edge is not None else _load_edge(conn, size)
+    tiles = list(edge) if edge is not None else load_edge(conn, size)
     dirty: dict[tuple[int, int], bytes] = {}
     carry = b"".join(hashes)
     level = 0

@@ -110,7 +110,7 @@ def test_batches_that_arrive_while_another_writer_holds_the_lock_join_one_transa
             for t in threads:
                 t.start()
             deadline = time.monotonic() + 10
-            while len(committer._pending) < 3:  # all three wait: the leader for the lock, the others for it
+            while committer.queued < 3:  # all three wait: the leader for the lock, the others for it
                 assert time.monotonic() < deadline, "the batches did not queue"
                 time.sleep(0.01)
         for t in threads:

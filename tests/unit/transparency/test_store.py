@@ -185,10 +185,10 @@ def test_the_edge_read_in_one_query_is_the_edge_read_tile_by_tile(engine: Engine
         total += n
         with engine.connect() as conn:
             assert store.tree_size(conn) == total
-            assert store._read_edge(conn, total) == store._load_edge(conn, total)
+            assert store.read_edge(conn, total) == store.load_edge(conn, total)
             # a size the tree does not have (behind or ahead of the ledger) is not answered from the edge
-            assert store._read_edge(conn, total - 1) is None
-            assert store._read_edge(conn, total + 1) is None
+            assert store.read_edge(conn, total - 1) is None
+            assert store.read_edge(conn, total + 1) is None
 
 
 def test_appends_alternating_with_another_process_keep_the_roots_of_a_fresh_tree(engine: Engine) -> None:
