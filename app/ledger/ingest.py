@@ -49,20 +49,24 @@ class AppendListeners:
 
 
 @dataclass(eq=False)
-class _Job:
+class Batch:
+    """One request's validated tuples on their way into a group commit, and what became of them."""
+
     meta: CertMeta
     prepared: list[PreparedTuple]
     actor: Mapping[str, Any] | None = None
     stored: list[str] = field(init=False)  # the ledger bodies (tuple + actor): built before the lock is taken
+    size: int = field(init=False)  # characters of those bodies: the batch's share of its group's one message
     result: IngestResult | None = None
     error: BaseException | None = None
     done: bool = False
 
     def __post_init__(self) -> None:
         self.stored = [with_actor(p.body_text, self.actor) for p in self.prepared]
+        self.size = sum(len(b) for b in self.stored)
 
 
-def store_batches(conn: Connection, jobs: Sequence[_Job], recorded_at: str) -> None:
+def store_batches(conn: Connection, jobs: Sequence[Batch], recorded_at: str) -> None:
     """Inside the write transaction: drop retries, refuse reused seqs (before writing anything), append, index.
 
     Each batch is judged on its own against what is stored and what earlier batches of the group accepted, so
@@ -73,7 +77,7 @@ def store_batches(conn: Connection, jobs: Sequence[_Job], recorded_at: str) -> N
     a duplicate, not a conflict."""
     existing = repo.existing_evidence_many(conn, [(j.meta.id, [p.robot_seq for p in j.prepared]) for j in jobs])
     taken = {key: without_actor(text) for key, text in existing.items()}
-    accepted: list[tuple[_Job, list[int], int]] = []  # job, indexes of its new tuples, its duplicates
+    accepted: list[tuple[Batch, list[int], int]] = []  # job, indexes of its new tuples, its duplicates
     for job in jobs:
         cid = job.meta.id
         seen: dict[int, str] = {}
@@ -122,13 +126,16 @@ class GroupCommitter:
     """
 
     MAX_GROUP = 64
+    # A group's bodies travel to PostgreSQL as one array parameter, and a server message is capped at 1 GB:
+    # past this many stored bytes a group closes (the batch that would cross it waits for the next one).
+    MAX_GROUP_BYTES = 256 * 1024 * 1024
 
     def __init__(self, engine: Engine, listeners: AppendListeners | None = None, clock: Clock = SYSTEM) -> None:
         self.engine = engine
         self.listeners = listeners or AppendListeners()
         self.clock = clock
         self._cond = threading.Condition()
-        self._pending: list[_Job] = []
+        self._pending: list[Batch] = []
         self._leading = False
         self.commits = 0
         self.batches = 0
@@ -136,7 +143,7 @@ class GroupCommitter:
     def submit(self, meta: CertMeta, prepared: list[PreparedTuple],
                actor: Mapping[str, Any] | None = None) -> IngestResult:
         """Store a validated batch durably (with whatever batches arrive meanwhile); retries are counted."""
-        job = _Job(meta, prepared, actor)
+        job = Batch(meta, prepared, actor)
         with self._cond:
             self._pending.append(job)
             while self._leading and not job.done:
@@ -145,9 +152,9 @@ class GroupCommitter:
             if lead:
                 self._leading = True
         if lead:
-            group: list[_Job] = []
+            group: list[Batch] = []  # filled once taken, so the finally below releases it even if _run raises
             try:
-                group = self._run()
+                self._run(job, group)
             finally:
                 with self._cond:
                     self._leading = False
@@ -165,34 +172,42 @@ class GroupCommitter:
         with self._cond:
             return len(self._pending)
 
-    def _take(self) -> list[_Job]:
-        with self._cond:
-            group, self._pending = self._pending[:self.MAX_GROUP], self._pending[self.MAX_GROUP:]
-        return group
+    def _take(self, leader: Batch, into: list[Batch]) -> None:
+        """Move the leader's batch and the oldest others (up to MAX_GROUP, MAX_GROUP_BYTES) into `into`.
 
-    def _run(self) -> list[_Job]:
-        """Lead one transaction; returns the batches it was for.
+        The leader's own batch always goes first: any waiter may win the wake-up, and a leader whose batch was
+        left queued would return without an answer."""
+        with self._cond:
+            rest = [b for b in self._pending if b is not leader]
+            into.append(leader)
+            size = leader.size
+            while rest and len(into) < self.MAX_GROUP and size + rest[0].size <= self.MAX_GROUP_BYTES:
+                size += rest[0].size
+                into.append(rest.pop(0))
+            self._pending = rest
+
+    def _run(self, leader: Batch, group: list[Batch]) -> None:
+        """Lead one transaction, for the batches it moves into `group`.
 
         The group is taken once the write lock is held, not before: while another process's transaction
         holds the lock, the batches that arrive here join this one instead of waiting for the next, so
         processes that take turns at the lock still commit big groups."""
-        group: list[_Job] = []
         try:
             with self.engine.connect() as conn:
                 with conn.begin():  # BEGIN IMMEDIATE: the head is read under the lock
-                    group = self._take()
+                    self._take(leader, group)
                     store_batches(conn, group, format_recorded_at(self.clock.now()))
         except BaseException as exc:  # noqa: BLE001 - every batch of the group learns the commit failed
-            group = group or self._take()
+            if not group:  # failed before it held the lock: fail what would have been this group
+                self._take(leader, group)
             for job in group:
                 job.result = None
                 job.error = job.error if isinstance(job.error, Conflict) else _shared_error(exc)
-            return group
+            return
         self.commits += 1
         self.batches += len(group)
         if any(j.result is not None and j.result.accepted for j in group):
             self.listeners.notify()
-        return group
 
 
 def _shared_error(exc: BaseException) -> BaseException:

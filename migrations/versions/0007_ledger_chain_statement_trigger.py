@@ -5,9 +5,10 @@ previous entry's hash): 17 µs a row, two thirds of a 100-row append's time insi
 This AFTER STATEMENT trigger sees the statement's rows as a transition table and checks them in one query:
 every new row must follow an entry that exists once the statement has run, with `prev_hash` that entry's hash
 (genesis for seq 1). With `seq` the primary key (no seq stored twice) that is exactly "the rows extend the
-head, in order, leaving no gap": a row whose predecessor is missing (a gap, or one ahead of the head) or whose
-`prev_hash` is not its predecessor's hash fails the statement, and nothing of it is stored. Same name, same
-message. SQLite has no statement-level triggers and keeps its row trigger (no network round trips there).
+head as one run, leaving no gap": a row whose predecessor is missing (a gap, or one ahead of the head) or whose
+`prev_hash` is not its predecessor's hash fails the statement, and nothing of it is stored. Unlike the row
+trigger it does not care in which order one statement lists its rows (the stored chain is the same). Same
+name, same message. SQLite has no statement-level triggers and keeps its row trigger (no network round trips there).
 
 Revision ID: 0007
 Revises: 0006

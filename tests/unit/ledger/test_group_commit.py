@@ -18,7 +18,7 @@ from app.ledger import repository
 from app.ledger.evidence import PreparedTuple
 from app.ledger.facts import CertMeta
 from app.ledger.hashing import canonical_body
-from app.ledger.ingest import GroupCommitter, _Job, store_batches
+from app.ledger.ingest import Batch, GroupCommitter, store_batches
 from app.policy.rules import CertificatePolicy
 
 pytestmark = pytest.mark.both_databases
@@ -44,8 +44,8 @@ def _tuple(seq: int, value: str = "a") -> PreparedTuple:
     return PreparedTuple(seq, canonical_body({"seq": seq, "v": value}))
 
 
-def _job(cid: str, *tuples: PreparedTuple) -> _Job:
-    return _Job(_meta(cid), list(tuples), ACTOR)
+def _job(cid: str, *tuples: PreparedTuple) -> Batch:
+    return Batch(_meta(cid), list(tuples), ACTOR)
 
 
 def _stored(engine: Engine) -> set[tuple[str, int]]:
@@ -53,7 +53,7 @@ def _stored(engine: Engine) -> set[tuple[str, int]]:
         return {(r[0], int(r[1])) for r in run(conn, "SELECT certificate_id, robot_seq FROM evidence_index")}
 
 
-def _outcome(job: _Job) -> Any:
+def _outcome(job: Batch) -> Any:
     if job.error is not None:
         return type(job.error).__name__
     assert job.result is not None
@@ -119,4 +119,30 @@ def test_batches_that_arrive_while_another_writer_holds_the_lock_join_one_transa
         other.dispose()
     assert sorted(r.accepted for r in results) == [1, 1, 1]
     assert (committer.commits, committer.batches) == (1, 3)
+    assert _stored(engine) == {("c0", 1), ("c1", 1), ("c2", 1)}
+
+
+@pytest.mark.parametrize("limit", ["MAX_GROUP", "MAX_GROUP_BYTES"])
+def test_a_full_group_leaves_the_rest_for_the_next_transaction(engine: Engine, settings: Settings,
+                                                               limit: str) -> None:
+    committer = GroupCommitter(engine)
+    setattr(committer, limit, 2 if limit == "MAX_GROUP" else 2 * Batch(_meta("c"), [_tuple(1)], ACTOR).size)
+    other = make_engine(settings.database_url)
+    results: list[Any] = []
+    try:
+        with other.connect() as holder, holder.begin():
+            threads = [threading.Thread(target=lambda i=i: results.append(
+                committer.submit(_meta(f"c{i}"), [_tuple(1)], ACTOR))) for i in range(3)]
+            for t in threads:
+                t.start()
+            deadline = time.monotonic() + 10
+            while committer.queued < 3:
+                assert time.monotonic() < deadline, "the batches did not queue"
+                time.sleep(0.01)
+        for t in threads:
+            t.join(10)
+    finally:
+        other.dispose()
+    assert sorted(r.accepted for r in results) == [1, 1, 1]
+    assert (committer.commits, committer.batches) == (2, 3)
     assert _stored(engine) == {("c0", 1), ("c1", 1), ("c2", 1)}
