@@ -17,12 +17,13 @@ $(STAMP): pyproject.toml clients/ros_bridge/pyproject.toml
 demo: $(STAMP)
 	$(BIN)/veriros demo
 
-# Tests run in TEST_WORKERS processes (pytest-xdist; most of the suite's time is spent starting and waiting on
+# Tests run in TEST_WORKERS processes (pytest-xdist; much of the suite's time is spent starting and waiting on
 # other processes, so two workers use both cores of a small machine); TEST_WORKERS=0 runs them in this one.
+# Whole files go to one worker (loadfile): a module's shared server then starts once, not once per worker.
 TEST_WORKERS ?= 2
 
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # The dashboard's browser tests drive Debian's chromium (tests/ui); install it where missing and possible,
 # else those tests skip and say so.
