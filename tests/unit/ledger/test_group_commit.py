@@ -98,35 +98,9 @@ def test_a_group_of_only_retries_appends_nothing_and_answers_the_head(engine: En
     assert head.seq == 2 and all(j.result is not None and j.result.ledger_head == head for j in jobs)
 
 
-def test_batches_that_arrive_while_another_writer_holds_the_lock_join_one_transaction(
-        engine: Engine, settings: Settings) -> None:
-    committer = GroupCommitter(engine)
-    other = make_engine(settings.database_url)
-    results: list[Any] = []
-    try:
-        with other.connect() as holder, holder.begin():  # another process's write transaction holds the lock
-            threads = [threading.Thread(target=lambda i=i: results.append(
-                committer.submit(_meta(f"c{i}"), [_tuple(1)], ACTOR))) for i in range(3)]
-            for t in threads:
-                t.start()
-            deadline = time.monotonic() + 10
-            while committer.queued < 3:  # all three wait: the leader for the lock, the others for it
-                assert time.monotonic() < deadline, "the batches did not queue"
-                time.sleep(0.01)
-        for t in threads:
-            t.join(10)
-    finally:
-        other.dispose()
-    assert sorted(r.accepted for r in results) == [1, 1, 1]
-    assert (committer.commits, committer.batches) == (1, 3)
-    assert _stored(engine) == {("c0", 1), ("c1", 1), ("c2", 1)}
-
-
-@pytest.mark.parametrize("limit", ["MAX_GROUP", "MAX_GROUP_BYTES"])
-def test_a_full_group_leaves_the_rest_for_the_next_transaction(engine: Engine, settings: Settings,
-                                                               limit: str) -> None:
-    committer = GroupCommitter(engine)
-    setattr(committer, limit, 2 if limit == "MAX_GROUP" else 2 * Batch(_meta("c"), [_tuple(1)], ACTOR).size)
+def _three_batches_queued_behind_another_writer(committer: GroupCommitter, settings: Settings) -> list[Any]:
+    """Three one-tuple batches submitted while another connection's write transaction holds the lock, so all
+    three queue (the leader for the lock, the others for it) before any commits; their results."""
     other = make_engine(settings.database_url)
     results: list[Any] = []
     try:
@@ -143,6 +117,24 @@ def test_a_full_group_leaves_the_rest_for_the_next_transaction(engine: Engine, s
             t.join(10)
     finally:
         other.dispose()
+    return results
+
+
+def test_batches_that_arrive_while_another_writer_holds_the_lock_join_one_transaction(
+        engine: Engine, settings: Settings) -> None:
+    committer = GroupCommitter(engine)
+    results = _three_batches_queued_behind_another_writer(committer, settings)
+    assert sorted(r.accepted for r in results) == [1, 1, 1]
+    assert (committer.commits, committer.batches) == (1, 3)
+    assert _stored(engine) == {("c0", 1), ("c1", 1), ("c2", 1)}
+
+
+@pytest.mark.parametrize("limit", ["MAX_GROUP", "MAX_GROUP_BYTES"])
+def test_a_full_group_leaves_the_rest_for_the_next_transaction(engine: Engine, settings: Settings,
+                                                               limit: str) -> None:
+    committer = GroupCommitter(engine)
+    setattr(committer, limit, 2 if limit == "MAX_GROUP" else 2 * Batch(_meta("c"), [_tuple(1)], ACTOR).size)
+    results = _three_batches_queued_behind_another_writer(committer, settings)
     assert sorted(r.accepted for r in results) == [1, 1, 1]
     assert (committer.commits, committer.batches) == (2, 3)
     assert _stored(engine) == {("c0", 1), ("c1", 1), ("c2", 1)}
