@@ -217,8 +217,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
     from app.transparency.cli import verify_log_proof  # the transparency-log proof the document carries
 
     log_check = verify_log_proof(args, summary)
-    if log_check.note:
-        human(args, f"note: {log_check.note}")
+    if log_check.note:  # a remark beside the verdict, on stderr as `veriros log` puts its notes: stdout starts
+        # with the verdict, whether or not the document happened to carry a log proof
+        print(f"veriros: note: {log_check.note}", file=sys.stderr)
     if log_check.code == EXIT_VERIFY_FAILED:
         answer.update(result="invalid", reason=log_check.message)
         human(args, f"INVALID: {log_check.message}")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -89,6 +90,17 @@ def test_admit_json_out_verify_check_status_revoke(server: Server, fleet_file: P
     status_doc = server.cli("verify", str(tmp_path / "st.json"), "--server", server.url)
     assert status_doc.returncode == 5 and status_doc.stdout.startswith("REVOKED"), status_doc.stdout
     assert server.cli("cert", "status", cid, "--server", server.url).returncode == 5
+    # Once a checkpoint covers the revocation the status carries a log proof; unchecked without --log-key, and
+    # said so on stderr: stdout still starts with the verdict.
+    deadline = time.monotonic() + 30
+    with server.client() as anyone:
+        while (doc := anyone.get(f"/v1/certificates/{cid}/status").json())["log"] is None:
+            assert time.monotonic() < deadline, "no checkpoint covered the revocation"
+            time.sleep(0.05)
+    (tmp_path / "proved.json").write_text(json.dumps(doc))
+    proved = server.cli("verify", str(tmp_path / "proved.json"), "--server", server.url)
+    assert proved.returncode == 5 and proved.stdout.startswith("REVOKED"), proved.stdout
+    assert "note: the log proof was not checked; give --log-key" in proved.stderr
 
     revs = server.cli("revocations", "--server", server.url, "--json")
     assert [r["certificate_id"] for r in json.loads(revs.stdout)["revocations"]] == [cid]
