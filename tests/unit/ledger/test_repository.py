@@ -121,6 +121,40 @@ def test_the_insert_trigger_refuses_every_statement_that_does_not_extend_the_hea
         assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
 
 
+@pytest.mark.both_databases
+def test_the_chain_guard_holds_on_a_ledger_with_entries_across_a_downgrade_and_upgrade(
+        db: tuple[str, Engine]) -> None:
+    """Migration 0007 swaps PostgreSQL's row trigger for a statement check (and back on downgrade); at no
+    revision does a ledger with entries take a non-extending insert, and at each it takes a good one."""
+    from alembic import command
+    from sqlalchemy import exc as sa_exc
+
+    from app.db import alembic_config, current_revision, head_revision, insert_rows
+    from app.ledger.hashing import seal
+
+    url, engine = db
+    cols = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
+    types = ("bigint", "text", "text", "text", "text", "text", "text")
+    _append(engine, 2)
+    for revision in ("0006", "head"):
+        engine.dispose()
+        if revision == "head":
+            upgrade(url)
+        else:
+            command.downgrade(alembic_config(url), revision)
+        with engine.connect() as conn:
+            h = repository.head(conn)
+        with pytest.raises(sa_exc.DBAPIError, match="extend the chain"):
+            with engine.connect() as conn, conn.begin():
+                insert_rows(conn, cols, types, [(h.seq + 2, "evidence", None, "{}", T, h.hash, "f" * 64)])
+        with engine.connect() as conn, conn.begin():
+            e = seal(h.hash, h.seq + 1, "evidence", None, "{}", T)
+            insert_rows(conn, cols, types, [(e.seq, "evidence", None, "{}", T, h.hash, e.hash)])
+    assert current_revision(url) == head_revision()
+    with engine.connect() as conn:
+        assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
+
+
 def test_a_row_edited_behind_the_databases_back_is_found(db: tuple[str, Engine], tmp_path: Path,
                                                          capsys: pytest.CaptureFixture[str]) -> None:
     _append(db[1], 5)
