@@ -14,10 +14,11 @@ import pytest
 from sqlalchemy.engine import Engine
 
 from app.cli import main as cli_main
-from app.db import make_engine, upgrade
+from app.db import insert_rows, make_engine, upgrade
 from app.ledger import repository
 from app.ledger.hashing import (
     canonical_body,
+    seal,
 )
 
 D = Decimal
@@ -44,6 +45,22 @@ def db(tmp_path: Path, db_backend: str, request: pytest.FixtureRequest) -> Itera
 def _append(engine: Engine, n: int, start: int = 0) -> None:
     with engine.connect() as conn, conn.begin():
         repository.append(conn, [("evidence", "c", canonical_body({"i": start + i})) for i in range(n)], T)
+
+
+_LEDGER_COLS = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
+_LEDGER_TYPES = ("bigint", "text", "text", "text", "text", "text", "text")
+Row = tuple[int, str, None, str, str, str, str]
+
+
+def _row(seq: int, prev: str) -> Row:
+    """A ledger row at `seq` linked to `prev`, sealed as the project seals it (right or wrong for the head)."""
+    return (seq, "evidence", None, "{}", T, prev, seal(prev, seq, "evidence", None, "{}", T).hash)
+
+
+def _insert(engine: Engine, rows: list[Row]) -> None:
+    """Rows straight into the ledger through the project's multi-row insert, in one write transaction."""
+    with engine.connect() as conn, conn.begin():
+        insert_rows(conn, _LEDGER_COLS, _LEDGER_TYPES, rows)
 
 
 @pytest.mark.both_databases
@@ -89,34 +106,23 @@ def test_the_insert_trigger_refuses_every_statement_that_does_not_extend_the_hea
     refused statement is stored; a correct run is accepted."""
     from sqlalchemy import exc as sa_exc
 
-    from app.db import insert_rows
-    from app.ledger.hashing import seal
-
-    cols = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
-    types = ("bigint", "text", "text", "text", "text", "text", "text")
-
-    def row(seq: int, prev: str) -> tuple[int, str, None, str, str, str, str]:
-        return (seq, "evidence", None, "{}", T, prev, seal(prev, seq, "evidence", None, "{}", T).hash)
-
-    def refused(rows: list[tuple[int, str, None, str, str, str, str]]) -> None:
+    def refused(rows: list[Row]) -> None:
         with pytest.raises(sa_exc.DBAPIError, match="extend the chain|duplicate key|UNIQUE constraint"):
-            with db[1].connect() as conn, conn.begin():
-                insert_rows(conn, cols, types, rows)
+            _insert(db[1], rows)
 
-    refused([row(1, "f" * 64)])                                  # the first entry must link to genesis
+    refused([_row(1, "f" * 64)])                                  # the first entry must link to genesis
     _append(db[1], 2)
     with db[1].connect() as conn:
         h = repository.head(conn)
-    good3 = row(3, h.hash)
-    refused([row(4, h.hash)])                                    # a gap
-    refused([row(3, "0" * 64)])                                  # not the head's hash
-    refused([good3, row(4, "e" * 64), row(5, "e" * 64)])         # one bad link inside a run
-    refused([good3, row(5, good3[6])])                           # a gap inside a run
-    refused([row(2, "0" * 64)])                                  # a seq stored twice
+    good3 = _row(3, h.hash)
+    refused([_row(4, h.hash)])                                    # a gap
+    refused([_row(3, "0" * 64)])                                  # not the head's hash
+    refused([good3, _row(4, "e" * 64), _row(5, "e" * 64)])         # one bad link inside a run
+    refused([good3, _row(5, good3[6])])                           # a gap inside a run
+    refused([_row(2, "0" * 64)])                                  # a seq stored twice
     with db[1].connect() as conn:
         assert repository.head(conn) == h
-    with db[1].connect() as conn, conn.begin():
-        insert_rows(conn, cols, types, [good3, row(4, good3[6])])
+    _insert(db[1], [good3, _row(4, good3[6])])
     with db[1].connect() as conn:
         assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
 
@@ -129,12 +135,9 @@ def test_the_chain_guard_holds_on_a_ledger_with_entries_across_a_downgrade_and_u
     from alembic import command
     from sqlalchemy import exc as sa_exc
 
-    from app.db import alembic_config, current_revision, head_revision, insert_rows
-    from app.ledger.hashing import seal
+    from app.db import alembic_config, current_revision, head_revision
 
     url, engine = db
-    cols = "ledger_entries (seq, kind, certificate_id, body, recorded_at, prev_hash, hash)"
-    types = ("bigint", "text", "text", "text", "text", "text", "text")
     _append(engine, 2)
     for revision in ("0006", "head"):
         engine.dispose()
@@ -145,11 +148,8 @@ def test_the_chain_guard_holds_on_a_ledger_with_entries_across_a_downgrade_and_u
         with engine.connect() as conn:
             h = repository.head(conn)
         with pytest.raises(sa_exc.DBAPIError, match="extend the chain"):
-            with engine.connect() as conn, conn.begin():
-                insert_rows(conn, cols, types, [(h.seq + 2, "evidence", None, "{}", T, h.hash, "f" * 64)])
-        with engine.connect() as conn, conn.begin():
-            e = seal(h.hash, h.seq + 1, "evidence", None, "{}", T)
-            insert_rows(conn, cols, types, [(e.seq, "evidence", None, "{}", T, h.hash, e.hash)])
+            _insert(engine, [_row(h.seq + 2, h.hash)])  # a gap
+        _insert(engine, [_row(h.seq + 1, h.hash)])
     assert current_revision(url) == head_revision()
     with engine.connect() as conn:
         assert repository.verify(conn).to_dict() == {"ok": True, "entries": 4, "first_bad_seq": None}
